@@ -1,0 +1,197 @@
+"""Smooth reference paths with arc length, heading and curvature, and their Frenet frame.
+
+A :class:`ReferencePath` is a dense polyline (0.5 m spacing) with exact cumulative arc length
+``s`` and a continuous heading. Conversions are batched numba kernels
+(:mod:`particlepred.geometry._kernels`); see that module for the exact definition of the frame,
+which makes Cartesian -> Frenet -> Cartesian exact to 1e-9 m for every point closer to the
+path than its radius of curvature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+DS = 0.5
+"""Vertex spacing of reference paths, in metres."""
+
+
+def resample_polyline(xy, ds=DS):
+    """Resample a polyline at uniform arc-length spacing.
+
+    Parameters
+    ----------
+    xy : array_like, shape (M, 2)
+        Vertices; consecutive duplicates are dropped.
+    ds : float
+        Target spacing in metres; the last vertex is always kept.
+
+    Returns
+    -------
+    ndarray, shape (K, 2)
+
+    Examples
+    --------
+    >>> resample_polyline([[0.0, 0.0], [2.0, 0.0]], ds=0.5).shape
+    (5, 2)
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    keep = np.concatenate([[True], seg > 1e-9])
+    xy = xy[keep]
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    n = max(int(np.ceil(s[-1] / ds)), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.column_stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])])
+
+
+def smooth_polyline(xy, sigma_m=2.0, ds=DS):
+    """Gaussian-smooth a polyline along its arc length, keeping both end points.
+
+    The ends are padded by linear extrapolation, so smoothing neither shortens the path nor
+    bends its ends towards the middle.
+
+    Examples
+    --------
+    >>> line = smooth_polyline([[0.0, 0.0], [10.0, 0.0]])
+    >>> bool(np.allclose(line[:, 1], 0.0))
+    True
+    """
+    xy = resample_polyline(xy, ds)
+    if len(xy) < 3 or sigma_m <= 0:
+        return xy
+    pad = int(np.ceil(3 * sigma_m / ds))
+    k = np.arange(1, pad + 1)[:, None]
+    head = xy[0] - k[::-1] * (xy[1] - xy[0])
+    tail = xy[-1] + k * (xy[-1] - xy[-2])
+    ext = np.vstack([head, xy, tail])
+    sm = gaussian_filter1d(ext, sigma_m / ds, axis=0, mode="nearest")[pad:-pad]
+    return resample_polyline(sm, ds)
+
+
+@dataclass(frozen=True, eq=False)
+class ReferencePath:
+    """A smooth path with exact arc length, continuous heading and curvature.
+
+    Parameters
+    ----------
+    xy : ndarray, shape (M, 2)
+        Vertices, about :data:`DS` apart.
+    name : str
+        Route name, for example ``"30046->30012"``.
+    lanelets : tuple of int
+        Lanelet ids the route passes, in driving order.
+    lanelet_s : ndarray, shape (len(lanelets),)
+        Arc length at which each lanelet starts on this path.
+    ring_lanelets : tuple of int
+        The lanelets of the route that belong to the roundabout's ring.
+
+    Attributes
+    ----------
+    s : ndarray, shape (M,)
+        Cumulative arc length of the vertices, ``s[0] == 0``.
+    heading : ndarray, shape (M,)
+        Unwrapped heading at the vertices, radians.
+    curvature : ndarray, shape (M,)
+        Signed curvature, 1/m, positive to the left.
+
+    Examples
+    --------
+    >>> t = np.linspace(0, np.pi, 200)
+    >>> arc = ReferencePath.from_polyline(np.column_stack([10 * np.cos(t), 10 * np.sin(t)]), sigma_m=0)
+    >>> round(arc.length, 1), round(float(np.median(arc.curvature)), 3)
+    (31.4, 0.1)
+    >>> s, d = arc.to_frenet(np.array([[0.0, 12.0]]))
+    >>> round(float(s[0]), 2), round(float(d[0]), 2)
+    (15.71, -2.0)
+    """
+
+    xy: np.ndarray
+    name: str = ""
+    lanelets: tuple = ()
+    lanelet_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ring_lanelets: tuple = ()
+    s: np.ndarray = field(init=False, repr=False)
+    heading: np.ndarray = field(init=False, repr=False)
+    curvature: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        xy = np.ascontiguousarray(self.xy, dtype=np.float64)
+        if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2 or not np.isfinite(xy).all():
+            raise ValueError(f"reference path {self.name!r}: need (M>=2, 2) finite vertices, got {xy.shape}")
+        seg = np.hypot(*np.diff(xy, axis=0).T)
+        if np.any(seg <= 1e-9):
+            raise ValueError(f"reference path {self.name!r}: repeated vertices")
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        # Heading from central differences of the smooth polyline; unwrapped so that linear
+        # interpolation between vertices never wraps through -pi/pi.
+        g = np.gradient(xy, s, axis=0)
+        heading = np.unwrap(np.arctan2(g[:, 1], g[:, 0]))
+        curvature = np.gradient(heading, s)
+        object.__setattr__(self, "xy", xy)
+        object.__setattr__(self, "s", s)
+        object.__setattr__(self, "heading", heading)
+        object.__setattr__(self, "curvature", curvature)
+        object.__setattr__(self, "lanelet_s", np.asarray(self.lanelet_s, dtype=np.float64))
+        for a in ("xy", "s", "heading", "curvature", "lanelet_s"):
+            getattr(self, a).setflags(write=False)
+
+    @classmethod
+    def from_polyline(cls, xy, sigma_m=2.0, **kw):
+        """Build a path from raw vertices, resampled at :data:`DS` and smoothed."""
+        return cls(smooth_polyline(xy, sigma_m), **kw)
+
+    @property
+    def length(self):
+        """Total arc length in metres."""
+        return float(self.s[-1])
+
+    def to_frenet(self, xy):
+        """Cartesian points (..., 2) -> arc length s (...) and signed lateral offset d (...).
+
+        d is positive to the left of the driving direction. Points beyond an end are projected
+        on the straight continuation of the path, so s may be < 0 or > length. Non-finite
+        points give NaN.
+        """
+        from particlepred.geometry import _kernels
+
+        xy = np.asarray(xy, dtype=np.float64)
+        flat = np.ascontiguousarray(xy.reshape(-1, 2))
+        s, d = _kernels.to_frenet(self.xy, self.s, self.heading, flat)
+        return s.reshape(xy.shape[:-1]), d.reshape(xy.shape[:-1])
+
+    def to_cartesian(self, s, d=None):
+        """Frenet (s, d), any shape (...) -> Cartesian xy (..., 2) and path heading (...)."""
+        from particlepred.geometry import _kernels
+
+        s = np.asarray(s, dtype=np.float64)
+        d = np.zeros_like(s) if d is None else np.broadcast_to(np.asarray(d, dtype=np.float64), s.shape)
+        xy, h = _kernels.to_cartesian(
+            self.xy, self.s, self.heading, np.ascontiguousarray(s.ravel()), np.ascontiguousarray(d.ravel())
+        )
+        return xy.reshape(s.shape + (2,)), h.reshape(s.shape)
+
+    def heading_at(self, s):
+        """Path heading at arc length s (linear between vertices, constant beyond the ends)."""
+        return np.interp(s, self.s, self.heading)
+
+    def curvature_at(self, s):
+        """Path curvature at arc length s."""
+        return np.interp(s, self.s, self.curvature)
+
+    def lanelet_at(self, s):
+        """Lanelet id (int64 array) the path runs through at arc length s."""
+        idx = np.clip(np.searchsorted(self.lanelet_s, s, side="right") - 1, 0, len(self.lanelets) - 1)
+        return np.asarray(self.lanelets, dtype=np.int64)[idx]
+
+    def ring_span(self):
+        """(s_in, s_out): where the path enters and leaves the ring; (nan, nan) if it never does."""
+        ring = np.isin(np.asarray(self.lanelets), np.asarray(self.ring_lanelets, dtype=np.int64))
+        if not ring.any():
+            return float("nan"), float("nan")
+        first = int(np.argmax(ring))
+        last = len(ring) - 1 - int(np.argmax(ring[::-1]))
+        end = self.lanelet_s[last + 1] if last + 1 < len(self.lanelet_s) else self.length
+        return float(self.lanelet_s[first]), float(end)

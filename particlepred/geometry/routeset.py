@@ -1,0 +1,165 @@
+"""The set of reference paths of one roundabout, with the route prior and DTW temperature.
+
+A :class:`RouteSet` is what inference needs from the map and the training recordings: one
+:class:`~particlepred.geometry.refpath.ReferencePath` per route (entry -> exit), how often each
+route was driven in training (the prior of the route posterior) and the fitted DTW temperature.
+It is saved as a single ``.npz`` file (no pickle) so that inference never needs the map or the
+recordings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from particlepred.errors import DataError
+from particlepred.geometry.refpath import ReferencePath
+
+FORMAT = "particlepred-routeset-1"
+
+CONSISTENT_D_M = 3.0
+"""A vehicle is consistent with a route when all its points lie within this lateral distance."""
+
+END_MARGIN_M = 2.0
+"""...and project no further than this beyond the path's ends."""
+
+
+@dataclass(frozen=True, eq=False)
+class RouteSet:
+    """Reference paths of one scenario.
+
+    Parameters
+    ----------
+    scenario : str
+        Scenario name, for example ``"DR_USA_Roundabout_FT"``.
+    paths : tuple of ReferencePath
+    prior : ndarray, shape (R,)
+        Route probabilities from the training recordings (sums to 1).
+    tau : float
+        DTW temperature of the route posterior, metres.
+    meta : dict
+        Provenance: how the paths were built and from which recordings.
+
+    Examples
+    --------
+    >>> line = ReferencePath(np.column_stack([np.linspace(0, 50, 101), np.zeros(101)]), name="a->b")
+    >>> rs = RouteSet("toy", (line,))
+    >>> rs.consistent(np.array([[[5.0, 1.0], [10.0, 1.2]]]))
+    array([[ True]])
+    """
+
+    scenario: str
+    paths: tuple
+    prior: np.ndarray = None
+    tau: float = 1.0
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        n = len(self.paths)
+        prior = np.full(n, 1.0 / max(n, 1)) if self.prior is None else np.asarray(self.prior, dtype=np.float64)
+        if prior.shape != (n,) or not np.all(np.isfinite(prior)) or np.any(prior < 0) or prior.sum() <= 0:
+            raise ValueError(f"route set {self.scenario!r}: prior must be {n} non-negative finite numbers")
+        object.__setattr__(self, "prior", prior / prior.sum())
+
+    def __len__(self):
+        return len(self.paths)
+
+    @property
+    def names(self):
+        """Route names, in order."""
+        return [p.name for p in self.paths]
+
+    def index(self, name):
+        """Position of the route called ``name``."""
+        return self.names.index(name)
+
+    def with_(self, **changes):
+        """A copy with some fields replaced (the set itself is immutable)."""
+        return replace(self, **changes)
+
+    def project(self, xy):
+        """s and d of points (..., 2) on every route: two arrays (R, ...)."""
+        out = [p.to_frenet(xy) for p in self.paths]
+        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+
+    def consistent(self, tracks_xy, max_d=CONSISTENT_D_M, margin=END_MARGIN_M):
+        """Which routes each trajectory follows.
+
+        Parameters
+        ----------
+        tracks_xy : ndarray, shape (K, T, 2)
+            K trajectories; NaN rows (padding) are ignored.
+
+        Returns
+        -------
+        ndarray of bool, shape (K, R)
+            True where every point of trajectory k lies within ``max_d`` of route r and
+            within ``margin`` of its ends.
+        """
+        xy = np.asarray(tracks_xy, dtype=np.float64)
+        s, d = self.project(xy)
+        valid = np.isfinite(d)
+        L = np.array([p.length for p in self.paths])[:, None, None]
+        ok = (np.abs(d) <= max_d) & (s >= -margin) & (s <= L + margin)
+        return (ok | ~valid).all(axis=-1).T & valid.any(axis=-1).T
+
+    def save(self, path):
+        """Write the set to ``path`` (.npz) atomically: a temp file, then a rename."""
+        arrays = {}
+        for i, p in enumerate(self.paths):
+            arrays[f"xy_{i}"] = p.xy
+            arrays[f"lanelets_{i}"] = np.asarray(p.lanelets, dtype=np.int64)
+            arrays[f"lanelet_s_{i}"] = p.lanelet_s
+            arrays[f"ring_{i}"] = np.asarray(p.ring_lanelets, dtype=np.int64)
+        header = {
+            "format": FORMAT,
+            "scenario": self.scenario,
+            "names": self.names,
+            "prior": self.prior.tolist(),
+            "tau": float(self.tau),
+            "meta": self.meta,
+        }
+        arrays["header"] = np.array(json.dumps(header))
+        path = os.fspath(path)
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp.npz")
+        os.close(fd)
+        try:
+            np.savez_compressed(tmp, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path):
+        """Read a set written by :meth:`save`; a missing or corrupt file raises DataError."""
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise DataError(f"{path}: route set file not found")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                header = json.loads(str(z["header"]))
+                if header.get("format") != FORMAT:
+                    raise DataError(f"{path}: not a particlepred route set (format {header.get('format')!r})")
+                paths = []
+                for i, name in enumerate(header["names"]):
+                    paths.append(
+                        ReferencePath(
+                            z[f"xy_{i}"],
+                            name=name,
+                            lanelets=tuple(int(v) for v in z[f"lanelets_{i}"]),
+                            lanelet_s=z[f"lanelet_s_{i}"],
+                            ring_lanelets=tuple(int(v) for v in z[f"ring_{i}"]),
+                        )
+                    )
+        except DataError:
+            raise
+        except Exception as exc:  # zip, json, key and shape errors all mean a corrupt file
+            raise DataError(f"{path}: corrupt route set ({type(exc).__name__}: {exc})") from None
+        return cls(header["scenario"], tuple(paths), np.asarray(header["prior"]), header["tau"], header["meta"])
