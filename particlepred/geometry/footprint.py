@@ -1,17 +1,16 @@
 """Vehicle footprints as three equal circles, and the gaps between them.
 
-Each vehicle of length ``L`` and width ``W`` is cut along its length into three equal
-rectangles of length ``L/3``; each part is covered by the circle that circumscribes it, so the
-three circles together cover the whole ``L x W`` rectangle (paper Fig. 1). The centres sit at
-``-L/3, 0, +L/3`` along the heading from the vehicle centre and all share the radius
-``r = sqrt((L/6)**2 + (W/2)**2)``.
+A vehicle of length ``L`` and width ``W`` is cut along its length into three ``L/3 x W``
+parts, each covered by its circumscribed circle (paper Fig. 1): centres at ``-L/3, 0, +L/3``
+along the heading from the vehicle centre, common radius ``r = sqrt((L/6)**2 + (W/2)**2)``.
 
 The gap between two footprints is the smallest ``|c_a - c_b| - r_a - r_b`` over the 3 x 3
 circle pairs. One vehicle's circles share a radius, so the minimum is taken on squared centre
 distances, expanded as ``|rel|^2 + i^2 h_a^2 + j^2 h_b^2 + 2 i h_a rel.u_a - 2 j h_b rel.u_b
 - 2 i j h_a h_b u_a.u_b`` (``rel`` the centre offset, ``h = L/3``, ``u`` the heading unit
-vector, ``i, j`` in -1, 0, 1): four per-step products instead of nine vector differences,
-about 6x faster for 1000 particles, at a cancellation cost of ~1e-13 m.
+vector, ``i, j`` in -1, 0, 1). The minimum over ``j`` is closed-form, leaving 3 rows per step
+instead of 9 vector differences (~4x faster for 1000 particles); cancellation costs ~1e-13 m
+near contact, up to ~1e-8 m only in deep overlaps where circle centres nearly coincide.
 
 Conventions: metres, radians counter-clockwise from +x, float64. Time is the second-to-last
 axis of ``xy (..., T, 2)`` and the last of ``heading (..., T)``; lengths and widths are per
@@ -27,8 +26,6 @@ __all__ = ["circle_centres", "circle_radius", "min_gap", "overlaps", "per_step_g
 
 # Offsets of the three circle centres along the heading, in units of L/3.
 _OFFSETS = np.array([-1.0, 0.0, 1.0])
-# Circle index of vehicle a and of vehicle b for each of the 3 x 3 pairs.
-_PAIR_I, _PAIR_J = np.repeat(_OFFSETS, 3), np.tile(_OFFSETS, 3)
 
 
 def _finite(name: str, value) -> np.ndarray:
@@ -113,10 +110,6 @@ def circle_centres(xy, heading, length) -> np.ndarray:
         raise ValueError(f"xy must have shape (..., 2), got {xy.shape}")
     heading = _finite("heading", heading)
     length = _positive("length", length)
-    return _centres(xy, heading, length)
-
-
-def _centres(xy: np.ndarray, heading: np.ndarray, length: np.ndarray) -> np.ndarray:
     # Dividing by 3 (not multiplying by 1/3) keeps e.g. 4.5 m -> 1.5 m exact.
     step = (length / 3.0)[..., None] * _OFFSETS  # (..., 3)
     unit = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (..., 2)
@@ -156,8 +149,7 @@ def per_step_gap(xy_a, psi_a, len_a, wid_a, xy_b, psi_b, len_b, wid_b) -> np.nda
     Raises
     ------
     ValueError
-        If a shape is wrong, the two vehicles do not broadcast, an input is NaN or inf, or a
-        dimension is not positive.
+        Naming the argument whose shape is wrong, that is NaN/inf, or that is not positive.
 
     Examples
     --------
@@ -175,18 +167,19 @@ def per_step_gap(xy_a, psi_a, len_a, wid_a, xy_b, psi_b, len_b, wid_b) -> np.nda
     try:
         shape = np.broadcast_shapes(*named.values())
     except ValueError:
-        raise ValueError(f"(..., T) shapes do not broadcast (len/wid gain a T axis): {named}") from None
+        msg = f"(..., T) shapes do not broadcast (len/wid gain a T axis): {named}"
+        raise ValueError(msg) from None
     rx, ry = xy_a[..., 0] - xy_b[..., 0], xy_a[..., 1] - xy_b[..., 1]
     ha, hb = len_a / 3.0, len_b / 3.0
     ca, sa, cb, sb = np.cos(psi_a), np.sin(psi_a), np.cos(psi_b), np.sin(psi_b)
-    p = 2.0 * ha * (rx * ca + ry * sa)
-    q = 2.0 * hb * (rx * cb + ry * sb)
+    p, q = 2.0 * ha * (rx * ca + ry * sa), 2.0 * hb * (rx * cb + ry * sb)
     c = 2.0 * ha * hb * (ca * cb + sa * sb)
-    # The 9 circle pairs go on a new leading axis so every operation runs on contiguous slabs.
-    lead = (slice(None),) + (None,) * len(shape)
-    i, j = _PAIR_I[lead], _PAIR_J[lead]
-    d2 = (rx * rx + ry * ry) + (i * i) * (ha * ha) + (j * j) * (hb * hb)
-    d2 = d2 + i * p - j * q - (i * j) * c
+    # a's circle index i goes on a new leading axis, so each operation runs on contiguous slabs.
+    i = _OFFSETS[(slice(None),) + (None,) * len(shape)]
+    # b's index j enters as j^2 h_b^2 - j (q + i c); over j in {-1, 0, 1} its minimum is
+    # min(0, h_b^2 - |q + i c|), so 3 rows are evaluated instead of 9 pairs.
+    d2 = np.minimum(hb * hb - np.abs(q + i * c), 0.0)
+    d2 += (rx * rx + ry * ry) + (i * p + (i * i) * (ha * ha))
     # Coincident centres can round to a tiny negative square.
     d2 = np.maximum(d2.min(axis=0), 0.0)
     return np.sqrt(d2) - (np.hypot(len_a / 6.0, wid_a / 2.0) + np.hypot(len_b / 6.0, wid_b / 2.0))
@@ -237,10 +230,9 @@ def overlaps(xy_a, psi_a, len_a, wid_a, xy_b, psi_b, len_b, wid_b) -> np.ndarray
     Returns
     -------
     numpy.ndarray of bool, shape (...)
-        True where :func:`min_gap` is strictly negative. Footprints that only touch
-        (gap exactly 0) do NOT overlap. No tolerance is applied, so a touching pair whose gap
-        rounds to -1e-16 counts as overlapping; callers that need slack should threshold
-        :func:`min_gap` themselves.
+        True where :func:`min_gap` is strictly negative: footprints that only touch (gap
+        exactly 0) do NOT overlap. No tolerance is applied, so a gap that rounds to -1e-16
+        counts as overlapping; callers needing slack should threshold :func:`min_gap`.
 
     Raises
     ------
