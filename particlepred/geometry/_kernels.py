@@ -20,6 +20,8 @@ Beyond the two ends the path continues as a straight line along its end headings
 import numpy as np
 from numba import njit
 
+COARSE = 8
+
 
 @njit(cache=True)
 def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
@@ -72,13 +74,28 @@ def _root_on_segment(P, S, TH, i, x, y):
 @njit(cache=True)
 def _project_one(P, S, TH, x, y):
     M = P.shape[0]
+    # Coarse-to-fine nearest vertex. Every vertex has a coarse vertex within COARSE // 2
+    # vertices along the path, so within that arc length of it: scanning around each coarse
+    # vertex no further than that arc length from the best coarse distance finds the true
+    # nearest vertex, even where the path passes close to itself.
+    step = COARSE if M > 4 * COARSE else 1
+    reach = 0.5 * (S[min(step, M - 1)] - S[0]) if step > 1 else 0.0
+    bc = 1e300
+    for k in range(0, M, step):
+        dd = np.sqrt((P[k, 0] - x) ** 2 + (P[k, 1] - y) ** 2)
+        if dd < bc:
+            bc = dd
     best = 0
     bd = 1e300
-    for k in range(M):
-        dd = (P[k, 0] - x) ** 2 + (P[k, 1] - y) ** 2
-        if dd < bd:
-            bd = dd
-            best = k
+    for k in range(0, M, step):
+        dd = np.sqrt((P[k, 0] - x) ** 2 + (P[k, 1] - y) ** 2)
+        if dd > bc + 2.0 * reach + 1e-9:
+            continue
+        for j in range(max(k - step, 0), min(k + step + 1, M)):
+            dj = (P[j, 0] - x) ** 2 + (P[j, 1] - y) ** 2
+            if dj < bd:
+                bd = dj
+                best = j
     # The foot point lies on a segment next to the nearest vertex; widen the search for
     # sharp curves, and keep the root closest to the path where several exist.
     for width in (1, 3, 8):

@@ -8,9 +8,8 @@ iteration
    (all points within ``max_d`` laterally, inside the path's ends, moving forwards), keeping
    those whose mean |d| is within ``tie_m`` of the best. A track cut by the file boundary
    keeps every route that agrees with the part it shows;
-2. for each route, takes the lateral offsets d(s) of its tracks, their median in 1 m bins,
-   shrunk towards 0 where a bin has few points (weight n / (n + n0)), Gaussian-smoothed
-   along s;
+2. for each route, takes the lateral offsets d(s) of its tracks and their Gaussian-kernel
+   mean along s, shrunk towards 0 where few points fall (``n0`` pseudo-points at d = 0);
 3. moves the path by that offset along its normals and re-smooths it.
 
 The first pass uses a loose ``max_d`` (the centrelines can be 7 m off); later passes tighten
@@ -23,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from particlepred.geometry.refpath import ReferencePath
+from particlepred.geometry.refpath import KAPPA_MAX, ReferencePath
 from particlepred.geometry.routeset import END_MARGIN_M, CONSISTENT_D_M, RouteSet
 
 SCHEDULE = (7.5, 4.5, CONSISTENT_D_M, CONSISTENT_D_M)
@@ -80,24 +79,23 @@ def route_sets(routeset, tracks, max_d=CONSISTENT_D_M, tie_m=TIE_M, margin=END_M
     return member, mean_d
 
 
-def offset_profile(s, d, length, n0=10.0, bin_m=1.0, sigma_m=3.0):
-    """Smoothed median lateral offset of the tracks along a path, on a 1 m grid.
+def offset_profile(s, d, length, weights=None, n0=2.0, bin_m=1.0, sigma_m=3.0):
+    """Mean lateral offset of the tracks along a path: Gaussian kernel regression on a 1 m grid.
 
-    Returns ``(grid_s, offset)``; the offset is shrunk to 0 where data are sparse.
+    Sums and counts per bin are smoothed with the same kernel before dividing, so the profile
+    is smooth however unevenly the tracks cover the path, and ``n0`` pseudo-points per bin at
+    d = 0 shrink it towards the current path where data are sparse. Returns ``(grid_s, offset)``.
     """
     edges = np.arange(0.0, length + bin_m, bin_m)
     grid = np.clip(0.5 * (edges[:-1] + edges[1:]), 0.0, length)
-    off = np.zeros(len(grid))
-    if len(s):
-        idx = np.clip(np.digitize(s, edges) - 1, 0, len(grid) - 1)
-        order = np.argsort(idx, kind="stable")
-        idx, d = idx[order], d[order]
-        bounds = np.searchsorted(idx, np.arange(len(grid) + 1))
-        for b in range(len(grid)):
-            chunk = d[bounds[b] : bounds[b + 1]]
-            if len(chunk):
-                off[b] = np.median(chunk) * len(chunk) / (len(chunk) + n0)
-    off = gaussian_filter1d(off, sigma_m / bin_m, mode="nearest")
+    idx = np.clip(np.digitize(s, edges) - 1, 0, len(grid) - 1)
+    w = np.ones(len(d)) if weights is None else np.asarray(weights, dtype=np.float64)
+    total = np.bincount(idx, weights=w * d, minlength=len(grid)).astype(float)
+    count = np.bincount(idx, weights=w, minlength=len(grid)).astype(float)
+    k = sigma_m / bin_m
+    total = gaussian_filter1d(total, k, mode="constant")
+    count = gaussian_filter1d(count, k, mode="constant")
+    off = total / (count + n0)
     grid = np.concatenate([[0.0], grid, [length]])
     off = np.concatenate([[off[0]], off, [off[-1]]])
     return grid, off
@@ -105,12 +103,13 @@ def offset_profile(s, d, length, n0=10.0, bin_m=1.0, sigma_m=3.0):
 
 def _move(path, grid, off):
     xy, _ = path.to_cartesian(grid, off)
-    new = ReferencePath.from_polyline(xy, sigma_m=1.0, name=path.name)
+    new = ReferencePath.from_polyline(xy, sigma_m=1.0, kappa_max=KAPPA_MAX, name=path.name)
     # Lanelet boundaries move with the path: carry them over by projection.
     starts, _ = path.to_cartesian(path.lanelet_s)
     s, _ = new.to_frenet(starts)
     s = np.maximum.accumulate(np.clip(s, 0.0, new.length))
-    s[0] = 0.0
+    if len(s):
+        s[0] = 0.0
     return ReferencePath(
         new.xy, name=path.name, lanelets=path.lanelets, lanelet_s=s, ring_lanelets=path.ring_lanelets
     )
@@ -139,12 +138,16 @@ def refine_routes(routeset, tracks, schedule=SCHEDULE, stride=2):
         member, _ = route_sets(routeset, tracks, max_d=max_d)
         pts = np.vstack(tracks)
         which = np.repeat(np.arange(len(tracks)), [len(t) for t in tracks])
+        # A track cut by the file boundary fits every route it could have come from; its
+        # weight is split among them so that it does not drag a route's own entry or exit.
+        share = 1.0 / np.maximum(member.sum(axis=1), 1)
         paths = []
         for r, path in enumerate(routeset.paths):
             sel = member[which, r]
             s, d = path.to_frenet(pts[sel])
             inside = (s >= 0) & (s <= path.length)
-            paths.append(_move(path, *offset_profile(s[inside], d[inside], path.length)))
+            w = share[which[sel]][inside]
+            paths.append(_move(path, *offset_profile(s[inside], d[inside], path.length, w)))
         routeset = routeset.with_(paths=tuple(paths))
         history.append({"max_d": max_d, "tracks_assigned": int(member.any(axis=1).sum())})
     member, _ = route_sets(routeset, tracks)

@@ -71,6 +71,40 @@ def smooth_polyline(xy, sigma_m=2.0, ds=DS):
     return resample_polyline(sm, ds)
 
 
+KAPPA_MAX = 0.25
+"""Largest curvature (1/m) of a reference path: a 4 m radius, tighter than any car drives here."""
+
+
+def limit_curvature(xy, kappa_max=KAPPA_MAX, ds=DS, max_iter=60):
+    """Smooth a polyline only where its curvature exceeds ``kappa_max``.
+
+    Map centrelines kink where lanelets meet, and routes with few training tracks keep those
+    kinks after refinement. Each pass blends the vertices within 4 m of an offending vertex
+    towards a 1 m Gaussian smoothing of themselves, leaving the rest untouched.
+
+    Examples
+    --------
+    >>> corner = resample_polyline([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    >>> k = lambda xy: np.abs(np.gradient(np.unwrap(np.arctan2(*np.gradient(xy, axis=0).T[::-1])))).max() / DS
+    >>> bool(k(corner) > 1.0), bool(k(limit_curvature(corner)) <= KAPPA_MAX + 1e-9)
+    (True, True)
+    """
+    xy = resample_polyline(xy, ds)
+    reach = int(round(4.0 / ds))
+    for _ in range(max_iter):
+        g = np.gradient(xy, axis=0)
+        kappa = np.abs(np.gradient(np.unwrap(np.arctan2(g[:, 1], g[:, 0])))) / ds
+        bad = kappa > kappa_max
+        if not bad.any():
+            break
+        w = np.convolve(bad.astype(float), np.ones(2 * reach + 1), mode="same") > 0
+        w = gaussian_filter1d(w.astype(float), reach / 2.0)
+        w[[0, -1]] = 0.0  # keep the end points where the map puts them
+        sm = gaussian_filter1d(xy, 1.0 / ds, axis=0, mode="nearest")
+        xy = resample_polyline((1 - w[:, None]) * xy + w[:, None] * sm, ds)
+    return xy
+
+
 @dataclass(frozen=True, eq=False)
 class ReferencePath:
     """A smooth path with exact arc length, continuous heading and curvature.
@@ -139,9 +173,11 @@ class ReferencePath:
             getattr(self, a).setflags(write=False)
 
     @classmethod
-    def from_polyline(cls, xy, sigma_m=2.0, **kw):
-        """Build a path from raw vertices, resampled at :data:`DS` and smoothed."""
-        return cls(smooth_polyline(xy, sigma_m), **kw)
+    def from_polyline(cls, xy, sigma_m=2.0, kappa_max=None, **kw):
+        """Build a path from raw vertices, resampled at :data:`DS`, smoothed, and with its
+        curvature limited to ``kappa_max`` when given (see :func:`limit_curvature`)."""
+        xy = smooth_polyline(xy, sigma_m)
+        return cls(xy if kappa_max is None else limit_curvature(xy, kappa_max), **kw)
 
     @property
     def length(self):

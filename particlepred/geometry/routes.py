@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.errors import MapError
-from particlepred.geometry.refpath import ReferencePath
+from particlepred.geometry.refpath import KAPPA_MAX, ReferencePath
 from particlepred.geometry.routeset import RouteSet
 
 
@@ -81,7 +81,9 @@ def routes_from_map(lanelet_map, graph, scenario, sigma_m=2.0):
             if seq is None:
                 continue
             seq = list(seq)
-            path = ReferencePath.from_polyline(_centreline(seq), sigma_m=sigma_m, name=f"{a.id}->{b.id}")
+            path = ReferencePath.from_polyline(
+                _centreline(seq), sigma_m=sigma_m, kappa_max=KAPPA_MAX, name=f"{a.id}->{b.id}"
+            )
             paths.append(with_lanelets(path, seq, ring))
     if not paths:
         raise MapError(f"{scenario}: the routing graph has no route from an entry to an exit")

@@ -31,11 +31,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 
+from particlepred._atomic import atomic_path
 from particlepred.errors import DataError
 
 FORMAT = "particlepred-scenes-1"
@@ -98,20 +98,10 @@ class SceneSet:
 
     def save(self, path):
         """Write atomically (temp file, then rename)."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp.npz")
-        os.close(fd)
-        try:
-            # "file" would clash with savez's own first argument, hence the prefix.
-            arrays = {f"a_{k}": v for k, v in self.arrays.items()}
+        # "file" would clash with savez's own first argument, hence the prefix.
+        arrays = {f"a_{k}": v for k, v in self.arrays.items()}
+        with atomic_path(path, suffix=".npz") as tmp:
             np.savez_compressed(tmp, header=np.array(json.dumps({"format": FORMAT, **self.meta})), **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
 
     @classmethod
     def load(cls, path):

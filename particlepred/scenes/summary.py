@@ -43,25 +43,69 @@ def refpath_offset(scenes):
     return {"p50": float(np.percentile(d, 50)), "p95": float(np.percentile(d, 95))}
 
 
-def route_accuracy(scenes, routeset):
-    """How often the most probable route from the 1 s history is one the vehicle drove.
+def _ahead(path, s):
+    """The lanelets a path still runs through from arc length s on."""
+    i = int(np.searchsorted(path.lanelet_s, s, side="right")) - 1
+    return tuple(path.lanelets[max(i, 0) :])
 
-    "Drove" is the vehicle's full-track route set: routes that differ only outside the part of
-    the track that was recorded cannot be told apart even in hindsight, and all count.
-    Each (vehicle, t0) history is scored once.
+
+AGREE_M = 0.5
+
+
+def _agree_ahead(routeset, top, truth, s_from, s_to):
+    """Does route ``top`` stay within AGREE_M of a route in ``truth`` between two arc lengths?"""
+    if truth[top]:
+        return True
+    s = np.arange(s_from, max(s_to, s_from) + 0.25, 0.25)
+    pts, _ = routeset.paths[top].to_cartesian(s)
+    for r in np.flatnonzero(truth):
+        _, d = routeset.paths[r].to_frenet(pts)
+        if np.abs(d).max() <= AGREE_M:
+            return True
+    return False
+
+
+def route_accuracy(scenes, routeset):
+    """How often the most probable route from the 1 s history is the one the vehicle took.
+
+    Two scores per role, each (vehicle, t0) history counted once:
+
+    - ``full``: the top route is in the vehicle's full-track route set (routes that differ only
+      outside the recorded part of the track cannot be told apart even in hindsight, and all
+      count). Entry and exit must both be right.
+    - ``ahead``: routes are grouped by the lanelets they still run through from the vehicle's
+      position (what a predictor needs; the entry a vehicle came from is behind it), group
+      probabilities summed; the top group must contain a route of the track's set.
+    - ``horizon``: the top route must stay within ``AGREE_M`` of a route of the track's set
+      over the stretch the vehicle drives in the window's future: the reference path the
+      prediction uses is the right one for that horizon.
     """
     out = {}
     H = scenes.n_hist
+    a = scenes.arrays
     for role in ("ego", "pred"):
-        a = scenes.arrays
         keys = np.column_stack([a["file"], a[f"{role}_id"], a["t0"]])
         _, first = np.unique(keys, axis=0, return_index=True)
-        hits = []
+        full, ahead, horizon = [], [], []
         for w in first:
-            p, _ = route_posterior(routeset, a[f"{role}_xy"][w, :H])
-            hits.append(bool(a[f"{role}_routes"][w, int(np.argmax(p))]))
-        out[role] = float(np.mean(hits)) if hits else None
-        out[f"n_{role}_histories"] = len(hits)
+            hist = a[f"{role}_xy"][w, :H]
+            p, _ = route_posterior(routeset, hist)
+            truth = a[f"{role}_routes"][w]
+            top = int(np.argmax(p))
+            full.append(bool(truth[top]))
+            s_now, _ = routeset.paths[top].to_frenet(a[f"{role}_xy"][w, H - 1 :])
+            horizon.append(_agree_ahead(routeset, top, truth, s_now[0], np.nanmax(s_now)))
+            groups = {}
+            for r in np.flatnonzero(p > 0):
+                s, _ = routeset.paths[r].to_frenet(hist[-1:])
+                key = _ahead(routeset.paths[r], s[0])
+                g = groups.setdefault(key, [0.0, False])
+                g[0] += p[r]
+                g[1] |= bool(truth[r])
+            ahead.append(max(groups.values(), key=lambda g: g[0])[1] if groups else False)
+        out[role] = {"full": float(np.mean(full)) if full else None,
+                     "ahead": float(np.mean(ahead)) if ahead else None,
+                     "horizon": float(np.mean(horizon)) if horizon else None, "n": len(full)}
     return out
 
 
@@ -69,7 +113,9 @@ def summarize(scenes, routeset):
     """The JSON summary of ``particlepred scenes``.
 
     Keys: ``n_pairs``, ``n_windows``, ``per_file`` (pairs per recording), ``per_file_windows``,
-    ``frenet_roundtrip_max_m``, ``route_top1_accuracy`` ({"ego", "pred"}),
+    ``frenet_roundtrip_max_m``, ``route_top1_accuracy`` ({"ego", "pred"}, full route) and
+    ``route_top1_accuracy_ahead`` (the route ahead) and ``route_top1_accuracy_horizon`` (the
+    path over the window's future), see :func:`route_accuracy`;
     ``refpath_offset_m`` ({"p50", "p95"}), ``gt_min_gap_m`` (closest approach of the two
     recorded footprints over all windows), ``criteria`` and the recordings' track counts.
     """
@@ -92,8 +138,10 @@ def summarize(scenes, routeset):
         "per_file": per_file,
         "per_file_windows": per_file_w,
         "frenet_roundtrip_max_m": frenet_roundtrip_max(scenes, routeset),
-        "route_top1_accuracy": {"ego": acc["ego"], "pred": acc["pred"]},
-        "route_histories_scored": {"ego": acc["n_ego_histories"], "pred": acc["n_pred_histories"]},
+        "route_top1_accuracy": {r: acc[r]["full"] for r in ("ego", "pred")},
+        "route_top1_accuracy_ahead": {r: acc[r]["ahead"] for r in ("ego", "pred")},
+        "route_top1_accuracy_horizon": {r: acc[r]["horizon"] for r in ("ego", "pred")},
+        "route_histories_scored": {r: acc[r]["n"] for r in ("ego", "pred")},
         "refpath_offset_m": refpath_offset(scenes),
         "gt_min_gap_m": gap,
         "criteria": scenes.meta["criteria"],

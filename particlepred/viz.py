@@ -1,0 +1,95 @@
+"""matplotlib figures. The backend is Agg: figures are written to files, never shown."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from particlepred._atomic import atomic_path
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path):
+    """Write ``fig`` to ``path`` atomically (temp file, then rename), then close it."""
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=130, bbox_inches="tight")
+    finally:
+        _plt().close(fig)
+
+
+def draw_map(ax, lanelet_map):
+    """Lanelet boundaries in light grey."""
+    for ll in lanelet_map.laneletLayer:
+        for bound in (ll.leftBound, ll.rightBound):
+            pts = np.array([[p.x, p.y] for p in bound])
+            ax.plot(pts[:, 0], pts[:, 1], color="0.8", lw=0.6, zorder=1)
+
+
+def _circles(ax, xy, psi, length, width, color):
+    from matplotlib.patches import Circle
+
+    from particlepred.geometry.footprint import circle_centres, circle_radius
+
+    r = float(circle_radius(length, width))
+    for c in circle_centres(np.asarray(xy), np.asarray(psi), length):
+        ax.add_patch(Circle(c, r, fill=False, ec=color, lw=1.0, zorder=4))
+
+
+def plot_roundabout_scene(lanelet_map, routeset, scenes=None, window=0, title=None):
+    """The roundabout with every reference path, and one window of a scene set.
+
+    Parameters
+    ----------
+    lanelet_map : lanelet2.core.LaneletMap or None
+    routeset : RouteSet
+    scenes : SceneSet, optional
+    window : int
+        Which window to draw: ego (red) and pred (green) history solid, future dashed,
+        three-circle footprints at t0, the cross point, surrounding vehicles in grey.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 8))
+    if lanelet_map is not None:
+        draw_map(ax, lanelet_map)
+    cmap = plt.get_cmap("tab20")
+    for i, p in enumerate(routeset.paths):
+        ax.plot(p.xy[:, 0], p.xy[:, 1], color=cmap(i % 20), lw=0.8, alpha=0.6, zorder=2)
+    if scenes is not None and scenes.n_windows:
+        a = scenes.arrays
+        H = scenes.n_hist
+        for role, color in (("ego", "tab:red"), ("pred", "tab:green")):
+            xy = a[f"{role}_xy"][window]
+            path = routeset.paths[int(a[f"{role}_route"][window])]
+            ax.plot(path.xy[:, 0], path.xy[:, 1], color=color, lw=2.0, alpha=0.35, zorder=3)
+            ax.plot(xy[:H, 0], xy[:H, 1], "-o", color=color, ms=3, zorder=5, label=f"{role} history")
+            ax.plot(xy[H - 1 :, 0], xy[H - 1 :, 1], "--", color=color, lw=1.5, zorder=5, label=f"{role} future")
+            L, W = a[f"{role}_dims"][window]
+            _circles(ax, xy[H - 1], a[f"{role}_psi"][window, H - 1], L, W, color)
+        for k in range(a["surr_xy"].shape[1]):
+            sxy = a["surr_xy"][window, k]
+            if np.isfinite(sxy[-1]).all():
+                ax.plot(sxy[:, 0], sxy[:, 1], "-", color="0.4", lw=1.0, zorder=4)
+                _circles(ax, sxy[-1], a["surr_psi"][window, k, -1], *a["surr_dims"][window, k], "0.4")
+        cx, cy = a["cross_xy"][window]
+        ax.plot(cx, cy, "*", color="magenta", ms=14, zorder=6, label="cross point")
+        ax.legend(loc="upper right", fontsize=8)
+        centre = a["cross_xy"][window]
+        ax.set_xlim(centre[0] - 45, centre[0] + 45)
+        ax.set_ylim(centre[1] - 45, centre[1] + 45)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or f"{routeset.scenario}: {len(routeset)} reference paths")
+    return fig

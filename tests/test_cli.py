@@ -1,0 +1,84 @@
+"""The console command: contracts and one-line errors (no tracebacks)."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from particlepred.cli import main
+from particlepred.resources import data_dir
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "particlepred.cli", *args], capture_output=True, text=True)
+
+
+def test_scenes_command_writes_npz_and_summary(tmp_path):
+    out, js = tmp_path / "s.npz", tmp_path / "s.json"
+    rc = main(["scenes", "--data-dir", str(data_dir()), "--scenario", "DR_USA_Roundabout_FT", "--files", "033",
+               "--out", str(out), "--json", str(js)])
+    assert rc == 0 and out.exists()
+    s = json.loads(js.read_text())
+    assert s["n_pairs"] == 23 and s["per_file"] == {"vehicle_tracks_033": 23}
+    assert set(s["route_top1_accuracy"]) == {"ego", "pred"} and set(s["refpath_offset_m"]) == {"p50", "p95"}
+
+
+def test_demo_writes_figure_and_summary(tmp_path):
+    rc = main(["demo", "--out-dir", str(tmp_path)])
+    assert rc == 0
+    assert (tmp_path / "scene.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "summary.json").read_text())["n_pairs"] == 81
+
+
+def _dataset_copy(tmp_path):
+    root = tmp_path / "ds"
+    shutil.copytree(data_dir(), root)
+    return root
+
+
+@pytest.mark.parametrize(
+    "damage, expected",
+    [
+        ("no_map", "DR_USA_Roundabout_FT.osm"),
+        ("garbage_map", "DR_USA_Roundabout_FT.osm"),
+        ("nan", "vehicle_tracks_033.csv"),
+        ("bad_spec", "03x-"),
+        ("missing_file", "vehicle_tracks_040"),
+    ],
+)
+def test_bad_input_is_one_line_not_a_traceback(tmp_path, damage, expected):
+    root = _dataset_copy(tmp_path)
+    files = "033"
+    osm = root / "maps" / "DR_USA_Roundabout_FT.osm"
+    csv = root / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv"
+    if damage == "no_map":
+        osm.unlink()
+    elif damage == "garbage_map":
+        osm.write_text("<osm><node id='1' lat=")
+    elif damage == "nan":
+        lines = csv.read_text().splitlines()
+        parts = lines[5].split(",")
+        parts[4] = "nan"
+        lines[5] = ",".join(parts)
+        csv.write_text("\n".join(lines) + "\n")
+    elif damage == "bad_spec":
+        files = "03x-"
+    elif damage == "missing_file":
+        files = "040"
+    args = ["demo", "--data-dir", str(root), "--files", files, "--out-dir", str(tmp_path / "o")]
+    if damage == "nan":
+        args = ["scenes", "--data-dir", str(root), "--files", files, "--out", str(tmp_path / "x.npz")]
+    r = run(*args)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], r.stderr
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_missing_route_set_says_how_to_build_one(tmp_path):
+    r = run("scenes", "--data-dir", str(data_dir()), "--scenario", "DR_USA_Roundabout_FT", "--files", "033",
+            "--routes", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x.npz"))
+    assert r.returncode == 2 and "particlepred refpaths" in r.stderr

@@ -1,0 +1,96 @@
+"""Frenet conversions: exact round trips, ends, NaN, and the shipped FT paths."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from particlepred.geometry.refpath import ReferencePath, resample_polyline
+
+
+def arc(radius=15.0, sweep=1.5 * np.pi, n=300):
+    t = np.linspace(0.0, sweep, n)
+    return ReferencePath.from_polyline(np.column_stack([radius * np.cos(t), radius * np.sin(t)]), sigma_m=0)
+
+
+def test_straight_line_is_exact():
+    path = ReferencePath(np.column_stack([np.linspace(0, 10, 21), np.zeros(21)]))
+    s, d = path.to_frenet(np.array([[3.0, 2.0], [7.5, -1.0]]))
+    np.testing.assert_allclose(s, [3.0, 7.5], atol=1e-12)
+    np.testing.assert_allclose(d, [2.0, -1.0], atol=1e-12)  # d > 0 on the left
+
+
+def test_arc_length_heading_curvature_of_a_circle():
+    path = arc(radius=10.0, sweep=np.pi, n=2000)
+    assert path.length == pytest.approx(np.pi * 10.0, rel=2e-4)  # chords of a 0.5 m polyline
+    np.testing.assert_allclose(path.curvature[5:-5], 0.1, rtol=1e-3)
+    np.testing.assert_allclose(np.diff(path.heading) > 0, True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    s=st.floats(0.0, 70.0),
+    d=st.floats(-10.0, 10.0),
+)
+def test_frenet_to_cartesian_round_trip(s, d):
+    path = arc()
+    xy, _ = path.to_cartesian(np.array([s]), np.array([d]))
+    s2, d2 = path.to_frenet(xy)
+    assert abs(s2[0] - s) < 1e-8 and abs(d2[0] - d) < 1e-8
+
+
+@settings(max_examples=60, deadline=None)
+@given(x=st.floats(-25.0, 25.0), y=st.floats(-25.0, 25.0))
+def test_cartesian_round_trip_is_exact_everywhere_near_the_path(x, y):
+    path = arc()
+    pt = np.array([[x, y]])
+    s, d = path.to_frenet(pt)
+    back, _ = path.to_cartesian(s, d)
+    if abs(d[0]) <= 10.0:
+        assert np.hypot(*(back - pt)[0]) < 1e-9
+
+
+def test_beyond_the_ends_extends_straight():
+    path = ReferencePath(np.column_stack([np.linspace(0, 10, 21), np.zeros(21)]))
+    s, d = path.to_frenet(np.array([[-3.0, 1.0], [14.0, -2.0]]))
+    np.testing.assert_allclose(s, [-3.0, 14.0], atol=1e-12)
+    np.testing.assert_allclose(d, [1.0, -2.0], atol=1e-12)
+    xy, h = path.to_cartesian(np.array([-3.0, 14.0]), np.array([1.0, -2.0]))
+    np.testing.assert_allclose(xy, [[-3.0, 1.0], [14.0, -2.0]], atol=1e-12)
+
+
+def test_nan_in_nan_out_and_batch_shapes():
+    path = arc()
+    pts = np.full((4, 3, 2), 5.0)
+    pts[1, 2] = np.nan
+    s, d = path.to_frenet(pts)
+    assert s.shape == (4, 3) and np.isnan(s[1, 2]) and np.isfinite(s[0]).all()
+    xy, h = path.to_cartesian(s, d)
+    assert xy.shape == (4, 3, 2) and h.shape == (4, 3)
+
+
+def test_bad_vertices_are_rejected_with_the_path_name():
+    with pytest.raises(ValueError, match="'r1'"):
+        ReferencePath(np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]), name="r1")
+    with pytest.raises(ValueError, match="finite"):
+        ReferencePath(np.array([[0.0, 0.0], [np.nan, 1.0]]), name="r2")
+
+
+def test_resample_polyline_spacing():
+    xy = resample_polyline([[0, 0], [3, 4], [3, 10]], ds=0.5)
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    np.testing.assert_allclose(seg.sum(), 11.0, rtol=1e-3)
+    assert seg.max() <= 0.5 + 1e-9
+
+
+def test_round_trip_on_shipped_ft_paths(ft_routes):
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for path in ft_routes.paths:
+        s = rng.uniform(0, path.length, 500)
+        d = rng.uniform(-3, 3, 500)
+        xy, _ = path.to_cartesian(s, d)
+        s2, d2 = path.to_frenet(xy)
+        back, _ = path.to_cartesian(s2, d2)
+        worst = max(worst, np.hypot(*(back - xy).T).max())
+    assert worst < 1e-9
