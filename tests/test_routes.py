@@ -139,3 +139,22 @@ def test_cross_point_of_merging_paths():
 def test_no_cross_point_for_parallel_paths():
     assert cross_point(line(0.0), line(5.0)) is None
     assert PairFrame.from_paths(line(0.0), line(5.0)) is None
+
+
+def test_query_extrapolates_a_turning_history_on_its_circle():
+    from particlepred.geometry.route_posterior import query
+
+    t = np.linspace(0.0, 0.5, 6)
+    hist = np.column_stack([15 * np.cos(t), 15 * np.sin(t)])
+    q = query(hist, 10)
+    assert q.shape == (16, 2)
+    np.testing.assert_allclose(np.hypot(*q.T), 15.0, atol=0.05)  # stays on the ring
+    # a standing vehicle has no heading: its extrapolation stays put
+    still = query(np.tile([3.0, 4.0], (6, 1)), 5)
+    np.testing.assert_allclose(still, np.tile([3.0, 4.0], (11, 1)), atol=1e-12)
+
+
+def test_route_posterior_rejects_nan_history(ft_routes):
+    hist = np.full((6, 2), np.nan)
+    with pytest.raises(ValueError, match="NaN"):
+        route_posterior(ft_routes, hist)

@@ -26,7 +26,11 @@ def _histories(tracks, member, n_hist, every):
     return hists, np.array(truth, dtype=bool).reshape(len(truth), member.shape[1])
 
 
-def fit_routeset(map_path, files, scenario, n_hist=6, every=5):
+EXTRAPOLATE_STEPS = 12
+"""2.4 s at 5 Hz; chosen on FT 028-031 among 0, 5, 8, 12, 16, 20 steps (route top-1 of pred)."""
+
+
+def fit_routeset(map_path, files, scenario, n_hist=6, every=5, extrapolate_steps=EXTRAPOLATE_STEPS):
     """Routes of ``map_path`` refined on ``files``, with prior and temperature fitted there.
 
     Parameters
@@ -40,6 +44,9 @@ def fit_routeset(map_path, files, scenario, n_hist=6, every=5):
         History length of the route posterior (6 points = 1 s at 5 Hz).
     every : int
         Stride between training histories along each track, in 5 Hz steps.
+    extrapolate_steps : int
+        Kinematic extrapolation of each history before DTW, see
+        :func:`particlepred.geometry.route_posterior.query`.
 
     Returns
     -------
@@ -53,7 +60,7 @@ def fit_routeset(map_path, files, scenario, n_hist=6, every=5):
     for f in files:
         rec = read_tracks(f).resample(2)
         tracks += [tr.xy for tr in rec.tracks.values() if tr.n >= 2]
-    routeset = refine_routes(routeset, tracks)
+    routeset = refine_routes(routeset, tracks).with_(extrapolate_steps=int(extrapolate_steps))
     member, _ = route_sets(routeset, tracks)
     hists, truth = _histories(tracks, member, n_hist, every)
     tau, info = fit_tau(routeset, hists, truth)

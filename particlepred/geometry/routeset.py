@@ -41,6 +41,9 @@ class RouteSet:
         Route probabilities from the training recordings (sums to 1).
     tau : float
         DTW temperature of the route posterior, metres.
+    extrapolate_steps : int
+        Length of the kinematic extrapolation appended to a history before DTW
+        (:func:`particlepred.geometry.route_posterior.query`).
     meta : dict
         Provenance: how the paths were built and from which recordings.
 
@@ -57,6 +60,7 @@ class RouteSet:
     prior: np.ndarray = None
     tau: float = 1.0
     meta: dict = field(default_factory=dict)
+    extrapolate_steps: int = 0
 
     def __post_init__(self):
         n = len(self.paths)
@@ -121,6 +125,7 @@ class RouteSet:
             "names": self.names,
             "prior": self.prior.tolist(),
             "tau": float(self.tau),
+            "extrapolate_steps": int(self.extrapolate_steps),
             "meta": self.meta,
         }
         arrays["header"] = np.array(json.dumps(header))
@@ -153,4 +158,5 @@ class RouteSet:
             raise
         except Exception as exc:  # zip, json, key and shape errors all mean a corrupt file
             raise DataError(f"{path}: corrupt route set ({type(exc).__name__}: {exc})") from None
-        return cls(header["scenario"], tuple(paths), np.asarray(header["prior"]), header["tau"], header["meta"])
+        return cls(header["scenario"], tuple(paths), np.asarray(header["prior"]), header["tau"], header["meta"],
+                   int(header.get("extrapolate_steps", 0)))
