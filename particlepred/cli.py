@@ -11,6 +11,8 @@ import json
 import os
 import sys
 
+import numpy as np
+
 from particlepred._atomic import atomic_path
 from particlepred.errors import ParticlepredError
 
@@ -114,6 +116,87 @@ def cmd_demo(args):
     print(f"  summary: {os.path.join(args.out_dir, 'summary.json')}")
 
 
+def _scenes_for(args, files, routes, n_future):
+    from particlepred.scenes.build import build_scenes
+    from particlepred.scenes.selection import Criteria
+
+    return build_scenes(files, routes, Criteria(n_future=n_future))
+
+
+def cmd_train(args):
+    from particlepred.evaluation.evaluate import entrance_mask
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.card import write_card
+    from particlepred.learning.train import TrainConfig, train_cvae
+
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    if args.val_files:
+        val = select_files(track_dir, args.val_files)
+        files = [f for f in files if f not in val]
+    else:  # the last recordings of the selection, never windows of the same recordings
+        n_val = max(1, round(0.125 * len(files)))
+        files, val = files[:-n_val], files[-n_val:]
+    if not files:
+        raise ParticlepredError("no training recordings left after the validation split")
+    n_future = int(round(args.horizon / 0.2))
+    tr, va = _scenes_for(args, files, rs, n_future), _scenes_for(args, val, rs, n_future)
+    if args.exclude_entrance is not None:
+        tr = tr.take(~entrance_mask(tr, rs, args.exclude_entrance))
+        va = va.take(~entrance_mask(va, rs, args.exclude_entrance))
+    if tr.n_windows == 0 or va.n_windows == 0:
+        raise ParticlepredError("no training or validation windows in the selected recordings")
+    cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta)
+    pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
+    pred.meta.update(
+        scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or
+        f"{args.scenario}.npz", train_files=[os.path.basename(f)[:-4] for f in files],
+        val_files=[os.path.basename(f)[:-4] for f in val], n_train_windows=tr.n_windows,
+        n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance,
+        command="particlepred " + " ".join(args.argv),
+    )
+    pred.save(args.out)
+    write_card(args.out, pred)
+    print(f"trained {hist['epochs_run']} epochs in {hist['seconds']:.0f} s (best {hist['best_epoch']}), "
+          f"{tr.n_windows} train / {va.n_windows} val windows -> {args.out}")
+
+
+def cmd_evaluate(args):
+    from particlepred.evaluation.evaluate import entrance_mask, evaluate
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.viz import plot_samples, save_figure
+
+    pred = CVAEPredictor.load(args.model)
+    horizon = args.horizon if args.horizon is not None else pred.n_future * 0.2
+    if int(round(horizon / 0.2)) != pred.n_future:
+        raise ParticlepredError(f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s")
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    scenes = _scenes_for(args, files, rs, pred.n_future)
+    if args.entrance is not None:
+        scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
+    result, samples = evaluate(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
+    result.update(scenario=args.scenario, files=scenes.meta["files"], model=str(args.model), entrance=args.entrance)
+    if args.json:
+        write_json(result, args.json)
+    if args.card:
+        from particlepred.learning.card import write_card
+
+        write_card(args.model, pred, result, "particlepred " + " ".join(args.argv))
+    if args.figure:
+        rng = np.random.default_rng(args.seed)
+        windows = sorted(rng.choice(scenes.n_windows, size=min(6, scenes.n_windows), replace=False).tolist())
+        save_figure(plot_samples(rs, scenes, samples, windows), args.figure)
+    m = result["methods"]
+    for name in ("cvae", "kf_ca", "cv"):
+        print(f"{name:>6}: RMSE at {horizon:g} s ego {m[name]['rmse']['ego'][-1]:.3f} m, pred {m[name]['rmse']['pred'][-1]:.3f} m; "
+              f"collision rate {m[name]['collision_rate']:.3f}")
+    print(f"{result['n_windows']} windows")
+
+
 def _data_args(p, required=True):
     p.add_argument("--data-dir", required=required, help="dataset root with maps/ and recorded_trackfiles/")
     p.add_argument("--scenario", default="DR_USA_Roundabout_FT", help="for example DR_USA_Roundabout_FT")
@@ -138,6 +221,33 @@ def build_parser():
     p.add_argument("--future-s", type=float, default=1.0, choices=[1.0, 3.0], help="future horizon, s")
     p.set_defaults(func=cmd_scenes)
 
+    p = sub.add_parser("train", help="train the CVAE")
+    _data_args(p)
+    p.add_argument("--out", required=True, help="model folder, e.g. models/cvae-ft-1s")
+    p.add_argument("--val-files", help="validation recordings (default: the last 1/8 of --files)")
+    p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--exclude-entrance", type=int, help="leave out windows whose ego enters from this lanelet")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=400)
+    p.add_argument("--beta", type=float, default=0.1, help="KL weight")
+    p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
+    _data_args(p)
+    p.add_argument("--model", required=True, help="model folder")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--horizon", type=float, choices=[1.0, 3.0], help="future, s (default: the model's)")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--entrance", type=int, help="only windows whose ego enters from this lanelet")
+    p.add_argument("--n-samples", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--figure", help="PNG of a few windows with their samples")
+    p.add_argument("--card", action="store_true", help="write these results into the model card")
+    p.set_defaults(func=cmd_evaluate)
+
     p = sub.add_parser("demo", help="run on the embedded recordings and write figures")
     _data_args(p, required=False)
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
@@ -148,7 +258,9 @@ def build_parser():
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     try:
         args.func(args)
     except (ParticlepredError, OSError) as exc:

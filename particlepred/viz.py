@@ -93,3 +93,37 @@ def plot_roundabout_scene(lanelet_map, routeset, scenes=None, window=0, title=No
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{routeset.scenario}: {len(routeset)} reference paths")
     return fig
+
+
+def plot_samples(routeset, scenes, samples, windows, n_show=20, title=""):
+    """A grid of windows with CVAE samples (thin), history (solid) and the truth (dashed).
+
+    ``samples`` is the output of :meth:`particlepred.learning.predictor.CVAEPredictor.sample`.
+    """
+    plt = _plt()
+    n = len(windows)
+    cols = min(n, 3)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 5 * rows), squeeze=False)
+    a, H = scenes.arrays, scenes.n_hist
+    F = samples["xy"].shape[3]
+    for ax, w in zip(axes.ravel(), windows):
+        for j, (role, color) in enumerate((("pred", "tab:green"), ("ego", "tab:red"))):
+            path = routeset.paths[int(samples["routes"][w, j])]
+            ax.plot(path.xy[:, 0], path.xy[:, 1], color=color, lw=1.0, alpha=0.3)
+            for k in range(min(n_show, samples["xy"].shape[1])):
+                ax.plot(samples["xy"][w, k, j, :, 0], samples["xy"][w, k, j, :, 1], color=color, lw=0.5, alpha=0.35)
+            xy = a[f"{role}_xy"][w]
+            ax.plot(xy[:H, 0], xy[:H, 1], "-o", color=color, ms=2.5, label=f"{role} history")
+            ax.plot(xy[H - 1 : H + F, 0], xy[H - 1 : H + F, 1], "k--", lw=1.2)
+        c = a["cross_xy"][w]
+        ax.plot(*c, "*", color="magenta", ms=10)
+        ax.set_xlim(c[0] - 30, c[0] + 30)
+        ax.set_ylim(c[1] - 30, c[1] + 30)
+        ax.set_aspect("equal")
+        ax.set_title(f"{scenes.meta['files'][a['file'][w]]} ego {a['ego_id'][w]} pred {a['pred_id'][w]}", fontsize=9)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize=7, loc="upper right")
+    fig.suptitle(title or "CVAE samples (thin), truth (dashed)")
+    return fig

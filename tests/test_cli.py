@@ -82,3 +82,30 @@ def test_missing_route_set_says_how_to_build_one(tmp_path):
     r = run("scenes", "--data-dir", str(data_dir()), "--scenario", "DR_USA_Roundabout_FT", "--files", "033",
             "--routes", str(tmp_path / "none.npz"), "--out", str(tmp_path / "x.npz"))
     assert r.returncode == 2 and "particlepred refpaths" in r.stderr
+
+
+def test_evaluate_json_contract(tmp_path):
+    from particlepred.resources import models_dir
+
+    js = tmp_path / "e.json"
+    rc = main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+               "--json", str(js), "--n-samples", "20", "--figure", str(tmp_path / "f.png")])
+    assert rc == 0 and (tmp_path / "f.png").exists()
+    r = json.loads(js.read_text())
+    assert r["horizon_s"] == 1.0 and r["n_windows"] == 249
+    assert set(r["methods"]) == {"cvae", "cv", "kf_ca"}
+    for m in r["methods"].values():
+        assert set(m) == {"rmse", "rmse_std", "min_ade", "min_fde", "collision_rate"}
+        for key in ("rmse", "rmse_std"):
+            assert set(m[key]) == {"ego", "pred"} and all(len(v) == 5 for v in m[key].values())
+        assert set(m["min_ade"]) == {"ego", "pred"} and 0.0 <= m["collision_rate"] <= 1.0
+    # a point method's minADE is its own ADE
+    assert r["methods"]["cv"]["min_ade"]["pred"] > r["methods"]["kf_ca"]["min_ade"]["pred"]
+
+
+def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
+    from particlepred.resources import models_dir
+
+    r = run("evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-3s"),
+            "--horizon", "1", "--json", str(tmp_path / "e.json"))
+    assert r.returncode == 2 and "predicts 3 s" in r.stderr and "Traceback" not in r.stderr

@@ -1,0 +1,1 @@
+"""Learning-based prediction: the CVAE that samples joint (pred, ego) futures (torch)."""

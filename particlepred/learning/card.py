@@ -1,0 +1,67 @@
+"""The model card (``README.md``) of a CVAE model folder, written from its own record."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from particlepred._atomic import atomic_path
+
+
+def _rmse_rows(result):
+    m = result["methods"]
+    F = len(m["cvae"]["rmse"]["ego"])
+    steps = [f"{0.2 * (k + 1):.1f}" for k in range(F)]
+    pick = list(range(F)) if F <= 5 else [4, 9, 14]
+    head = "| method | ego RMSE (m) at " + " / ".join(steps[k] for k in pick) + " s | pred RMSE (m) | minADE6 ego / pred | collision rate |"
+    rows = [head, "|---|---|---|---|---|"]
+    for name in ("cvae", "kf_ca", "cv"):
+        r = m[name]
+        ego = " ".join(f"{r['rmse']['ego'][k]:.3f}" for k in pick)
+        prd = " ".join(f"{r['rmse']['pred'][k]:.3f}" for k in pick)
+        rows.append(f"| {name} | {ego} | {prd} | {r['min_ade']['ego']:.3f} / {r['min_ade']['pred']:.3f} | {r['collision_rate']:.4f} |")
+    ratio = {v: m["cvae"]["rmse"][v][-1] / m["kf_ca"]["rmse"][v][-1] for v in ("ego", "pred")}
+    rows.append("")
+    rows.append(f"CVAE / KF-CA RMSE at {steps[-1]} s: ego {ratio['ego']:.3f}, pred {ratio['pred']:.3f}.")
+    return rows
+
+
+def write_card(folder, predictor, result=None, eval_command=None):
+    """(Re)write ``folder/README.md``; with ``result`` (from ``evaluate``) it includes the metrics."""
+    meta = predictor.meta
+    c = predictor.model.config
+    h = meta.get("history", {})
+    lines = [
+        f"# {os.path.basename(os.path.normpath(folder))} — model card",
+        "",
+        f"CVAE over the joint (pred, ego) future, {meta.get('horizon_s', c.n_future * 0.2):g} s at 5 Hz from 1 s of history,"
+        " decoding Frenet residuals on filterpy's constant-acceleration KF (`particlepred/learning/`).",
+        "",
+        "## Data and split",
+        "",
+        f"- scenario: {meta.get('scenario')}; route set `models/refpaths/{meta.get('routeset')}`",
+        f"- training recordings: {', '.join(meta.get('train_files', []))} ({meta.get('n_train_windows')} windows)",
+        f"- validation recordings (early stopping): {', '.join(meta.get('val_files', []))} ({meta.get('n_val_windows')} windows)",
+        f"- left-out entrance: {meta.get('exclude_entrance')}",
+        "- split by recording file, never by window; the test recordings were never used for fitting or choices.",
+        "",
+        "## Model and training",
+        "",
+        f"- config: `{json.dumps(c.as_dict())}`",
+        f"- KF prior (pred, ego): `{json.dumps([k.__dict__ for k in predictor.kf])}` (tuned on the training windows)",
+        f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
+        "",
+        "Reproduce:",
+        "",
+        "```bash",
+        f"{meta.get('command')}",
+        "```",
+    ]
+    if result is not None:
+        lines += ["", "## Metrics", "", f"On {result['n_windows']} windows of {', '.join(result['files'])}"
+                  f" (N = 100 samples, mean as the point prediction):", ""]
+        lines += _rmse_rows(result)
+        lines += ["", "```bash", f"{eval_command}", "```"]
+    with atomic_path(os.path.join(folder, "README.md")) as tmp:
+        with open(tmp, "w") as fh:
+            fh.write("\n".join(lines) + "\n")

@@ -1,0 +1,174 @@
+"""From scene windows to the CVAE's inputs, kinematic prior and targets.
+
+For each window the pair frame is chosen first:
+
+- ``routes="truth"`` (training): the routes each vehicle drove (from its full recorded track);
+- ``routes="posterior"`` (evaluation, inference): the most probable pair of routes from the
+  1 s histories (:func:`~particlepred.geometry.route_posterior.route_posterior`) whose paths
+  meet, so nothing from the future is used.
+
+The kinematic prior is filterpy's constant-acceleration Kalman filter run over the history and
+extrapolated (:func:`particlepred.evaluation.baselines.kf_ca`), expressed in the frame. On the
+validation recordings it is far closer to the truth than constant acceleration along the
+reference path (1 s RMSE 0.24 / 0.25 m against 0.43 / 0.58 m for ego / pred): the vehicles'
+own paths are smoother than any shared reference path, so CA in (s, d) inherits the path's
+small curvature wiggles. The network decodes (s, d) residuals on top of that prior, so it never
+starts below physics, and the Frenet residual does not depend on where the map lies.
+
+Inputs are map-agnostic: each vehicle's history and prior in its own local frame (origin at its
+current position, x along its heading), its Frenet state relative to the cross point, the
+curvature of its path ahead, its size, the other vehicle's relative state, and the surrounding
+vehicles' relative states (a separate set input).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from particlepred.evaluation.baselines import KFConfig, kf_ca
+from particlepred.geometry.pairframe import PairFrame
+from particlepred.geometry.route_posterior import route_posterior
+
+ROLES = ("pred", "ego")
+CURV_AHEAD_M = (0.0, 5.0, 10.0, 20.0, 30.0, 45.0)
+N_SURR_FEAT = 10
+
+
+@dataclass
+class Batch:
+    """Model-ready arrays for W windows (float64 here; the model casts to float32).
+
+    Attributes
+    ----------
+    x : (W, D) conditioning features
+    surr : (W, K, N_SURR_FEAT) surrounding-vehicle features, zero where absent
+    surr_mask : (W, K) True where a surrounding vehicle is present
+    prior_sd : (W, 2, F, 2) kinematic prior in the pair frame, roles (pred, ego)
+    target : (W, 2, F, 2) or None, ground-truth residual (s, d) on top of the prior
+    routes : (W, 2) route index of (pred, ego) used for the frame
+    s0 : (W, 2) arc length of the cross point on those routes
+    """
+
+    x: np.ndarray
+    surr: np.ndarray
+    surr_mask: np.ndarray
+    prior_sd: np.ndarray
+    target: np.ndarray | None
+    routes: np.ndarray
+    s0: np.ndarray
+
+
+def _rot(xy, psi):
+    c, s = np.cos(psi), np.sin(psi)
+    return np.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
+
+
+def choose_frames(scenes, routeset, routes="truth"):
+    """(W, 2) routes of (pred, ego) and (W, 2) cross-point arc lengths, one frame per window."""
+    a = scenes.arrays
+    W, H = scenes.n_windows, scenes.n_hist
+    rts = np.zeros((W, 2), np.int64)
+    s0 = np.zeros((W, 2))
+    cache = {}
+
+    def frame(re, rp):
+        if (re, rp) not in cache:
+            cache[(re, rp)] = PairFrame.from_paths(routeset.paths[re], routeset.paths[rp])
+        return cache[(re, rp)]
+
+    for w in range(W):
+        if routes == "truth":
+            rp, re = int(a["pred_route"][w]), int(a["ego_route"][w])
+            fr = frame(re, rp)
+        else:
+            pp, _ = route_posterior(routeset, a["pred_xy"][w, :H])
+            pe, _ = route_posterior(routeset, a["ego_xy"][w, :H])
+            joint = np.outer(pp, pe)
+            fr, rp, re = None, int(np.argmax(pp)), int(np.argmax(pe))
+            for k in np.argsort(joint.ravel())[::-1][:12]:
+                cand_p, cand_e = divmod(int(k), len(pe))
+                if joint.ravel()[k] <= 0:
+                    break
+                fr = frame(cand_e, cand_p)
+                if fr is not None:
+                    rp, re = cand_p, cand_e
+                    break
+        rts[w] = (rp, re)
+        if fr is not None:
+            s0[w] = (fr.s0_pred, fr.s0_ego)
+        else:  # paths that never meet: the origin at each vehicle's current position
+            for j, (role, r) in enumerate(zip(ROLES, (rp, re))):
+                s0[w, j] = routeset.paths[r].to_frenet(a[f"{role}_xy"][w, H - 1 : H])[0][0]
+    return rts, s0
+
+
+def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None):
+    """Features, prior and (if the future is in ``scenes``) targets for every window.
+
+    Parameters
+    ----------
+    scenes : SceneSet
+    routeset : RouteSet
+    kf : (KFConfig, KFConfig)
+        Prior KF of (pred, ego), tuned on training windows.
+    routes : {"truth", "posterior"}
+    n_future : int, optional
+        Prediction steps; defaults to the future the scenes hold.
+    """
+    a = scenes.arrays
+    H = scenes.n_hist
+    F = n_future or (a["ego_xy"].shape[1] - H)
+    W = scenes.n_windows
+    rts, s0 = choose_frames(scenes, routeset, routes)
+    feats, prior_sd = [], np.zeros((W, 2, F, 2))
+    target = np.zeros((W, 2, F, 2)) if a["ego_xy"].shape[1] >= H + F else None
+    for j, role in enumerate(ROLES):
+        xy, psi = a[f"{role}_xy"], a[f"{role}_psi"]
+        now, psi0 = xy[:, H - 1], psi[:, H - 1]
+        prior = kf_ca(xy[:, :H], a[f"{role}_v"][:, 0], F, kf[j])
+        s_now = np.zeros(W)
+        d_now = np.zeros(W)
+        curv = np.zeros((W, len(CURV_AHEAD_M)))
+        for r in np.unique(rts[:, j]):
+            m = rts[:, j] == r
+            path = routeset.paths[r]
+            s, d = path.to_frenet(prior[m])
+            prior_sd[m, j] = np.stack([s - s0[m, j, None], d], -1)
+            sn, dn = path.to_frenet(now[m])
+            s_now[m], d_now[m] = sn - s0[m, j], dn
+            curv[m] = path.curvature_at(sn[:, None] + np.array(CURV_AHEAD_M))
+            if target is not None:
+                gs, gd = path.to_frenet(xy[m, H : H + F])
+                target[m, j] = np.stack([gs - s0[m, j, None], gd], -1) - prior_sd[m, j]
+        hist_local = _rot(xy[:, : H - 1] - now[:, None], psi0[:, None])
+        prior_local = _rot(prior - now[:, None], psi0[:, None])
+        speed = np.hypot(*a[f"{role}_v"][:, H - 1].T)
+        feats += [hist_local.reshape(W, -1), prior_local.reshape(W, -1), speed[:, None], s_now[:, None],
+                  d_now[:, None], curv * 10.0, a[f"{role}_dims"]]
+    # the pred relative to the ego, in the ego's frame
+    e_now, e_psi = a["ego_xy"][:, H - 1], a["ego_psi"][:, H - 1]
+    rel = _rot(a["pred_xy"][:, H - 1] - e_now, e_psi)
+    relv = _rot(a["pred_v"][:, H - 1] - a["ego_v"][:, H - 1], e_psi)
+    feats += [rel, relv]
+    surr, mask = surround_features(scenes)
+    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0)
+
+
+def surround_features(scenes):
+    """(W, K, 10) relative positions and velocities of surrounding vehicles in both local frames."""
+    a = scenes.arrays
+    H = scenes.n_hist
+    sxy = a["surr_xy"]
+    mask = np.isfinite(sxy[:, :, H - 1, 0]) & np.isfinite(sxy[:, :, H - 2, 0])
+    cur = np.nan_to_num(sxy[:, :, H - 1])
+    vel = np.nan_to_num((sxy[:, :, H - 1] - sxy[:, :, H - 2]) / 0.2)
+    out = []
+    for role in ("ego", "pred"):
+        now, psi0 = a[f"{role}_xy"][:, H - 1], a[f"{role}_psi"][:, H - 1]
+        vnow = a[f"{role}_v"][:, H - 1]
+        out += [_rot(cur - now[:, None], psi0[:, None]) / 10.0, _rot(vel - vnow[:, None], psi0[:, None]) / 5.0]
+    out.append(np.nan_to_num(a["surr_dims"]) / 5.0)
+    feat = np.concatenate(out, -1)
+    return np.where(mask[..., None], feat, 0.0), mask

@@ -1,0 +1,129 @@
+"""A trained CVAE with everything it needs at inference: normalisation, prior KF, route set.
+
+A model folder holds ``weights.pt`` (tensors only, loaded with ``weights_only=True``),
+``config.json`` (architecture, horizon, KF noise, scenario, training record) and a model card.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from particlepred._atomic import atomic_path
+from particlepred.errors import DataError
+from particlepred.evaluation.baselines import KFConfig
+from particlepred.learning.cvae import CVAE, CVAEConfig
+from particlepred.learning.features import ROLES, build_batch
+
+FORMAT = "particlepred-cvae-1"
+
+
+class CVAEPredictor:
+    """Sample joint (pred, ego) futures for scene windows.
+
+    Parameters
+    ----------
+    model : CVAE
+    x_mean, x_std : ndarray (n_x,)
+        Input normalisation (training windows).
+    y_std : ndarray (2, F, 2)
+        Residual scale per role, step and coordinate.
+    kf : (KFConfig, KFConfig)
+        Prior / baseline KF of (pred, ego), tuned on training windows.
+    meta : dict
+        Scenario, horizon, training record.
+    """
+
+    def __init__(self, model, x_mean, x_std, y_std, kf, meta):
+        self.model = model.eval()
+        self.x_mean, self.x_std, self.y_std = x_mean, x_std, y_std
+        self.kf = tuple(kf)
+        self.meta = dict(meta)
+
+    @property
+    def n_future(self):
+        return self.model.config.n_future
+
+    X_CLIP = 5.0
+    """Normalised inputs are clipped here: a window unlike any in training (a rare route, a
+    heading flipped at standstill) must not send the decoder into extrapolation."""
+
+    def tensors(self, batch):
+        z = np.clip((batch.x - self.x_mean) / self.x_std, -self.X_CLIP, self.X_CLIP)
+        x = torch.as_tensor(z, dtype=torch.float32)
+        return x, torch.as_tensor(batch.surr, dtype=torch.float32), torch.as_tensor(batch.surr_mask)
+
+    def batch(self, scenes, routeset, routes="posterior"):
+        """Model inputs for ``scenes`` (see :func:`particlepred.learning.features.build_batch`)."""
+        return build_batch(scenes, routeset, self.kf, routes, self.n_future)
+
+    def sample(self, batch, routeset, n, generator):
+        """``n`` joint futures per window.
+
+        Returns
+        -------
+        dict
+            ``sd`` (W, n, 2, F, 2): Frenet (s, d) in the pair frame, roles (pred, ego);
+            ``xy`` (W, n, 2, F, 2): Cartesian; ``routes`` (W, 2) and ``s0`` (W, 2) of the frame.
+        """
+        x, surr, mask = self.tensors(batch)
+        res = self.model.sample(x, surr, mask, n, generator).double().numpy() * self.y_std
+        sd = batch.prior_sd[:, None] + res
+        xy = np.empty(sd.shape)
+        for j in range(len(ROLES)):
+            for r in np.unique(batch.routes[:, j]):
+                m = batch.routes[:, j] == r
+                s = sd[m, :, j, :, 0] + batch.s0[m, j, None, None]
+                xy[m, :, j] = routeset.paths[r].to_cartesian(s, sd[m, :, j, :, 1])[0]
+        return {"sd": sd, "xy": xy, "routes": batch.routes, "s0": batch.s0}
+
+    # -- persistence ----------------------------------------------------------------------
+    def save(self, folder):
+        """Write ``weights.pt`` and ``config.json`` atomically into ``folder``."""
+        os.makedirs(folder, exist_ok=True)
+        state = {f"model.{k}": v for k, v in self.model.state_dict().items()}
+        state.update(x_mean=torch.tensor(self.x_mean), x_std=torch.tensor(self.x_std), y_std=torch.tensor(self.y_std))
+        with atomic_path(os.path.join(folder, "weights.pt")) as tmp:
+            torch.save(state, tmp)
+        cfg = {"format": FORMAT, "cvae": self.model.config.as_dict(), "kf": [asdict(k) for k in self.kf], **self.meta}
+        with atomic_path(os.path.join(folder, "config.json")) as tmp:
+            with open(tmp, "w") as fh:
+                json.dump(cfg, fh, indent=2)
+
+    @classmethod
+    def load(cls, folder):
+        """Load a model folder; a missing, corrupt or mismatched one raises DataError."""
+        cpath, wpath = os.path.join(folder, "config.json"), os.path.join(folder, "weights.pt")
+        for p in (cpath, wpath):
+            if not os.path.exists(p):
+                raise DataError(f"{p}: model file not found")
+        try:
+            with open(cpath) as fh:
+                cfg = json.load(fh)
+            if cfg.get("format") != FORMAT:
+                raise DataError(f"{cpath}: not a particlepred CVAE config (format {cfg.get('format')!r})")
+            config = CVAEConfig(**cfg["cvae"])
+            kf = tuple(KFConfig(**k) for k in cfg["kf"])
+        except DataError:
+            raise
+        except Exception as exc:
+            raise DataError(f"{cpath}: corrupt model config ({type(exc).__name__}: {exc})") from None
+        try:
+            state = torch.load(wpath, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise DataError(f"{wpath}: corrupt model weights ({type(exc).__name__})") from None
+        model = CVAE(config)
+        try:
+            model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})
+            x_mean, x_std, y_std = (state[k].double().numpy() for k in ("x_mean", "x_std", "y_std"))
+        except (RuntimeError, KeyError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise DataError(f"{wpath}: weights do not match {cpath} ({first})") from None
+        if x_mean.shape != (config.n_x,) or y_std.shape != (2, config.n_future, 2):
+            raise DataError(f"{wpath}: normalisation does not match {cpath}")
+        meta = {k: v for k, v in cfg.items() if k not in ("format", "cvae", "kf")}
+        return cls(model, x_mean, x_std, y_std, kf, meta)

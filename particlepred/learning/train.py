@@ -1,0 +1,120 @@
+"""Training: Adam on the negative ELBO, validation split by recording, early stopping.
+
+The same seed gives the same model: the seed fixes torch's generator for initialisation,
+dropout, the reparameterisation noise and the batch order (training is an entry point, so it
+seeds torch's global generator once, here).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from particlepred.evaluation.baselines import tune_kf
+from particlepred.learning.cvae import CVAE, CVAEConfig
+from particlepred.learning.features import ROLES, build_batch
+from particlepred.learning.predictor import CVAEPredictor
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings."""
+
+    epochs: int = 300
+    batch_size: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    patience: int = 25
+    seed: int = 0
+    z_dim: int = 8
+    hidden: int = 128
+    beta: float = 0.5
+    dropout: float = 0.1
+    use_surr: bool = True
+    frames: str = "posterior"
+
+
+def _tune_kfs(scenes, n_future):
+    a, H = scenes.arrays, scenes.n_hist
+    out = []
+    for role in ROLES:
+        cfg, _ = tune_kf(a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0], a[f"{role}_xy"][:, H : H + n_future])
+        out.append(cfg)
+    return tuple(out)
+
+
+def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progress=True, max_seconds=None):
+    """Fit a CVAE on ``train_scenes``, stopping early on ``val_scenes`` (other recordings).
+
+    Returns
+    -------
+    predictor : CVAEPredictor
+    history : dict
+        Per-epoch train and validation losses, the best epoch and the wall time.
+    """
+    torch.manual_seed(config.seed)
+    H = train_scenes.n_hist
+    F = train_scenes.arrays["ego_xy"].shape[1] - H
+    kf = _tune_kfs(train_scenes, F)
+    # The frames of inference (routes from the 1 s history), not the driven routes: the
+    # network then learns to absorb the route posterior's mistakes instead of meeting them
+    # for the first time at test time.
+    tr = build_batch(train_scenes, routeset, kf, config.frames)
+    va = build_batch(val_scenes, routeset, kf, config.frames)
+    x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6
+    y_std = tr.target.std(0) + 1e-3
+    cvae_cfg = CVAEConfig(n_x=tr.x.shape[1], n_future=F, z_dim=config.z_dim, hidden=config.hidden,
+                          beta=config.beta, dropout=config.dropout, use_surr=config.use_surr)
+    model = CVAE(cvae_cfg)
+    pred = CVAEPredictor(model, x_mean, x_std, y_std, kf, {})
+    Xt, St, Mt = pred.tensors(tr)
+    Yt = torch.as_tensor(tr.target / y_std, dtype=torch.float32)
+    Xv, Sv, Mv = pred.tensors(va)
+    Yv = torch.as_tensor(va.target / y_std, dtype=torch.float32)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=8)
+    gen = torch.Generator().manual_seed(config.seed)
+    best, best_state, bad, hist = np.inf, None, 0, {"train": [], "val": [], "val_recon": []}
+    t0 = time.time()
+    bar = range(config.epochs)
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(bar, desc="train cvae", unit="epoch")
+    for epoch in bar:
+        model.train()
+        perm = torch.randperm(len(Xt), generator=gen)
+        tot = 0.0
+        for i in range(0, len(perm), config.batch_size):
+            idx = perm[i : i + config.batch_size]
+            loss, _, _ = model.loss(Xt[idx], St[idx], Mt[idx], Yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            tot += float(loss.detach()) * len(idx)
+        model.eval()
+        with torch.no_grad():
+            vl, vr, _ = model.loss(Xv, Sv, Mv, Yv)
+        vl = float(vl)
+        sched.step(vl)
+        hist["train"].append(tot / len(Xt))
+        hist["val"].append(vl)
+        hist["val_recon"].append(float(vr))
+        if progress:
+            bar.set_postfix(train=f"{tot / len(Xt):.3f}", val=f"{vl:.3f}")
+        if vl < best - 1e-4:
+            best, best_state, bad = vl, copy.deepcopy(model.state_dict()), 0
+            hist["best_epoch"] = epoch
+        else:
+            bad += 1
+        if bad >= config.patience or (max_seconds and time.time() - t0 > max_seconds):
+            break
+    model.load_state_dict(best_state)
+    hist["seconds"] = time.time() - t0
+    hist["epochs_run"] = len(hist["val"])
+    meta = {"train_config": asdict(config), "history": hist}
+    return CVAEPredictor(model, x_mean, x_std, y_std, kf, meta), hist

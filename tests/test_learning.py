@@ -1,0 +1,123 @@
+"""The CVAE: shapes, seeding, a short training run on data/, model files and their errors."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from particlepred.errors import DataError
+from particlepred.learning.cvae import CVAE, CVAEConfig
+from particlepred.learning.predictor import CVAEPredictor
+from particlepred.learning.train import TrainConfig, train_cvae
+from particlepred.resources import models_dir
+from particlepred.scenes.build import build_scenes
+
+SHIPPED_1S = models_dir() / "cvae-ft-1s"
+SHIPPED_3S = models_dir() / "cvae-ft-3s"
+
+
+@pytest.fixture(scope="module")
+def embedded(ft_files, ft_routes):
+    return build_scenes(ft_files[:1], ft_routes), build_scenes(ft_files[1:], ft_routes)
+
+
+@pytest.fixture(scope="module")
+def tiny(embedded, ft_routes):
+    tr, va = embedded
+    cfg = TrainConfig(epochs=6, hidden=32, z_dim=4, patience=100, seed=3)
+    return train_cvae(tr, va, ft_routes, cfg, progress=False)
+
+
+def test_cvae_sample_shapes_and_seeding():
+    model = CVAE(CVAEConfig(n_x=7, n_future=15)).eval()
+    x, surr, mask = torch.randn(4, 7), torch.randn(4, 6, 10), torch.rand(4, 6) > 0.5
+    a = model.sample(x, surr, mask, 5, torch.Generator().manual_seed(1))
+    b = model.sample(x, surr, mask, 5, torch.Generator().manual_seed(1))
+    c = model.sample(x, surr, mask, 5, torch.Generator().manual_seed(2))
+    assert a.shape == (4, 5, 2, 15, 2)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    # the residual is bounded, whatever the input
+    wild = model.sample(x * 1e6, surr, mask, 3, torch.Generator().manual_seed(0))
+    assert torch.isfinite(wild).all() and wild.abs().max() <= CVAE.RES_BOUND
+
+
+def test_surrounding_set_is_order_invariant():
+    model = CVAE(CVAEConfig(n_x=7, n_future=5)).eval()
+    x, surr = torch.randn(2, 7), torch.randn(2, 6, 10)
+    mask = torch.tensor([[True] * 4 + [False] * 2, [True] * 6])
+    perm = torch.tensor([3, 1, 0, 2, 5, 4])
+    h1 = model.condition(x, surr, mask)
+    h2 = model.condition(x, surr[:, perm], mask[:, perm])
+    torch.testing.assert_close(h1, h2)
+
+
+def test_short_training_lowers_the_loss_and_is_reproducible(tiny, embedded, ft_routes):
+    pred, hist = tiny
+    assert hist["train"][-1] < hist["train"][0]
+    assert hist["val"][-1] < hist["val"][0]
+    tr, va = embedded
+    again, hist2 = train_cvae(tr, va, ft_routes, TrainConfig(epochs=6, hidden=32, z_dim=4, patience=100, seed=3),
+                              progress=False)
+    assert hist2["train"] == hist["train"]
+    for k, v in pred.model.state_dict().items():
+        assert torch.equal(v, again.model.state_dict()[k])
+
+
+def test_predictor_outputs_frenet_and_cartesian(tiny, embedded, ft_routes):
+    pred, _ = tiny
+    _, va = embedded
+    batch = pred.batch(va, ft_routes, "posterior")
+    out = pred.sample(batch, ft_routes, 7, torch.Generator().manual_seed(0))
+    W = va.n_windows
+    assert out["sd"].shape == (W, 7, 2, 5, 2) and out["xy"].shape == (W, 7, 2, 5, 2)
+    assert np.isfinite(out["xy"]).all()
+    # Cartesian is the Frenet output mapped through the frame's paths
+    w, j = 0, 1
+    path = ft_routes.paths[out["routes"][w, j]]
+    back, _ = path.to_cartesian(out["sd"][w, :, j, :, 0] + out["s0"][w, j], out["sd"][w, :, j, :, 1])
+    np.testing.assert_allclose(back, out["xy"][w, :, j], atol=1e-9)
+
+
+def test_save_load_round_trip(tiny, tmp_path, embedded, ft_routes):
+    pred, _ = tiny
+    pred.save(tmp_path / "m")
+    back = CVAEPredictor.load(tmp_path / "m")
+    _, va = embedded
+    b = pred.batch(va, ft_routes, "posterior")
+    x1 = pred.sample(b, ft_routes, 3, torch.Generator().manual_seed(5))["xy"]
+    x2 = back.sample(b, ft_routes, 3, torch.Generator().manual_seed(5))["xy"]
+    np.testing.assert_array_equal(x1, x2)
+
+
+def test_corrupt_or_mismatched_model_files(tiny, tmp_path):
+    pred, _ = tiny
+    folder = tmp_path / "m"
+    pred.save(folder)
+    (folder / "weights.pt").write_bytes(b"not a torch file")
+    with pytest.raises(DataError, match="weights.pt.*corrupt"):
+        CVAEPredictor.load(folder)
+    pred.save(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["cvae"]["hidden"] = 64  # a config from another model
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match="do not match"):
+        CVAEPredictor.load(folder)
+    (folder / "config.json").write_text("{ truncated")
+    with pytest.raises(DataError, match="config.json"):
+        CVAEPredictor.load(folder)
+    shutil.rmtree(folder)
+    with pytest.raises(DataError, match="not found"):
+        CVAEPredictor.load(folder)
+
+
+@pytest.mark.parametrize("folder, steps", [(SHIPPED_1S, 5), (SHIPPED_3S, 15)])
+def test_shipped_models_load_and_sample(folder, steps, embedded, ft_routes):
+    pred = CVAEPredictor.load(folder)
+    assert pred.n_future == steps and pred.meta["train_files"][-1] == "vehicle_tracks_027"
+    assert "vehicle_tracks_033" not in pred.meta["train_files"] + pred.meta["val_files"]
+    _, va = embedded
+    sub = va.take(np.arange(3))
+    out = pred.sample(pred.batch(sub, ft_routes, "posterior"), ft_routes, 4, torch.Generator().manual_seed(0))
+    assert out["xy"].shape == (3, 4, 2, steps, 2) and np.isfinite(out["xy"]).all()
