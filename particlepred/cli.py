@@ -169,9 +169,12 @@ def cmd_evaluate(args):
     from particlepred.viz import plot_samples, save_figure
 
     pred = CVAEPredictor.load(args.model)
-    horizon = args.horizon if args.horizon is not None else pred.n_future * 0.2
+    horizon = args.horizon
     if int(round(horizon / 0.2)) != pred.n_future:
-        raise ParticlepredError(f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s")
+        raise ParticlepredError(
+            f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s "
+            f"(pass --horizon {pred.n_future * 0.2:g})"
+        )
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
@@ -239,7 +242,7 @@ def build_parser():
     _data_args(p)
     p.add_argument("--model", required=True, help="model folder")
     p.add_argument("--json", help="write the results here")
-    p.add_argument("--horizon", type=float, choices=[1.0, 3.0], help="future, s (default: the model's)")
+    p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s (default 1)")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--entrance", type=int, help="only windows whose ego enters from this lanelet")
     p.add_argument("--n-samples", type=int, default=100)
