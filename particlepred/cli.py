@@ -183,6 +183,19 @@ def cmd_evaluate(args):
         scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
     result, samples = evaluate(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
     result.update(scenario=args.scenario, files=scenes.meta["files"], model=str(args.model), entrance=args.entrance)
+    if args.irl:
+        from particlepred.evaluation.planning_eval import evaluate_mpc
+        from particlepred.planning.irl import CostModel
+        from particlepred.viz import plot_cost_check
+
+        if pred.n_future != 5:
+            raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
+        # the pred's path is the route posterior's choice, as for the CVAE
+        planning = evaluate_mpc(CostModel.load(args.irl), scenes, rs, routes=samples["routes"][:, 0], examples=3)
+        result["methods"]["mpc"] = planning["method"]
+        result["cost_check"] = planning["cost_check"]
+        if args.cost_figure and planning["examples"]:
+            save_figure(plot_cost_check(scenes, planning["examples"]), args.cost_figure)
     if args.json:
         write_json(result, args.json)
     if args.card:
@@ -197,7 +210,36 @@ def cmd_evaluate(args):
     for name in ("cvae", "kf_ca", "cv"):
         print(f"{name:>6}: RMSE at {horizon:g} s ego {m[name]['rmse']['ego'][-1]:.3f} m, pred {m[name]['rmse']['pred'][-1]:.3f} m; "
               f"collision rate {m[name]['collision_rate']:.3f}")
+    if "mpc" in m:
+        cc = result["cost_check"]
+        print(f"   mpc: RMSE at {horizon:g} s pred {m['mpc']['rmse']['pred'][-1]:.3f} m; collision-free {cc['optimum_collision_free']:.4f}, "
+              f"C(opt) <= C(gt) {cc['optimum_cost_le_truth']:.4f}, C(gt) < C(colliding) {cc['truth_lt_colliding']}, "
+              f"median solve {cc['median_solve_ms']:.1f} ms")
     print(f"{result['n_windows']} windows")
+
+
+def cmd_fit_irl(args):
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.planning.fit import fit_irl
+
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    n_held = max(1, round(0.125 * len(files)))
+    train_f, held_f = files[:-n_held], files[-n_held:]
+    if not train_f:
+        raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
+    tr, he = _scenes_for(args, train_f, rs, 5), _scenes_for(args, held_f, rs, 5)
+    model = fit_irl(tr, he, rs, stride=args.stride)
+    model.meta.update(scenario=args.scenario, train_files=[os.path.basename(f)[:-4] for f in train_f],
+                      heldout_files=[os.path.basename(f)[:-4] for f in held_f], command="particlepred " + " ".join(args.argv))
+    model.save(args.out)
+    out = {"theta": dict(zip(__import__("particlepred.planning.features", fromlist=["FEATURES"]).FEATURES,
+                             map(float, model.theta))), "scales": model.scales.tolist(), "v_limit": model.v_limit, **model.meta}
+    if args.json:
+        write_json(out, args.json)
+    print(f"theta {out['theta']}; held-out log-lik {model.meta['heldout_loglik']:.3f} "
+          f"(hand-set {model.meta['heldout_loglik_handset']:.3f}, shuffled {model.meta['heldout_loglik_shuffled']:.3f}) -> {args.out}")
 
 
 def _data_args(p, required=True):
@@ -238,6 +280,14 @@ def build_parser():
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
+    p = sub.add_parser("fit-irl", help="fit the IRL cost (Laplace max-ent IRL) on the pred vehicles")
+    _data_args(p)
+    p.add_argument("--out", required=True, help="cost file (.json), e.g. models/irl-ft/cost.json")
+    p.add_argument("--json", help="write the fit report here")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--stride", type=int, default=3, help="use every n-th window (they overlap)")
+    p.set_defaults(func=cmd_fit_irl)
+
     p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
     _data_args(p)
     p.add_argument("--model", required=True, help="model folder")
@@ -249,6 +299,8 @@ def build_parser():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--figure", help="PNG of a few windows with their samples")
     p.add_argument("--card", action="store_true", help="write these results into the model card")
+    p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
+    p.add_argument("--cost-figure", help="PNG comparing optimal, recorded and colliding futures with their costs")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="run on the embedded recordings and write figures")

@@ -127,3 +127,27 @@ def plot_samples(routeset, scenes, samples, windows, n_show=20, title=""):
     axes.ravel()[0].legend(fontsize=7, loc="upper right")
     fig.suptitle(title or "CVAE samples (thin), truth (dashed)")
     return fig
+
+
+def plot_cost_check(scenes, examples):
+    """Like the paper's Fig. 8: the MPC optimum, the recorded (rational) future and a colliding
+    (irrational) one for a few windows, each labelled with its cost C."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(examples), figsize=(5 * len(examples), 5), squeeze=False)
+    a, H = scenes.arrays, scenes.n_hist
+    for ax, ex in zip(axes[0], examples):
+        w = ex["window"]
+        F = len(ex["optimum"])
+        ax.plot(*a["ego_xy"][w, : H + F].T, "-", color="tab:red", lw=1.5, label="ego (plan = recorded)")
+        ax.plot(*a["pred_xy"][w, :H].T, "-o", color="0.3", ms=2.5, label="pred history")
+        for xy, color, name, c in ((ex["optimum"], "tab:blue", "optimal", ex["optimum_cost"]),
+                                   (a["pred_xy"][w, H : H + F], "tab:green", "recorded (rational)", ex["truth_cost"]),
+                                   (ex["colliding"], "tab:orange", "colliding (irrational)", ex["colliding_cost"])):
+            ax.plot(*np.vstack([a["pred_xy"][w, H - 1], xy]).T, "-", color=color, lw=2, label=f"{name}: C = {c:.2f}")
+        c = a["pred_xy"][w, H - 1]
+        ax.set_xlim(c[0] - 20, c[0] + 20)
+        ax.set_ylim(c[1] - 20, c[1] + 20)
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7)
+    fig.suptitle("IRL cost of optimal, rational and irrational futures of the pred")
+    return fig

@@ -72,9 +72,10 @@ def rollout(u, p):
 
 
 def _path_point(p, s, d):
-    S = torch.as_tensor(p.path_s, dtype=s.dtype)
-    P = torch.as_tensor(p.path_xy, dtype=s.dtype)
-    TH = torch.as_tensor(p.path_heading, dtype=s.dtype)
+    # the path arrays are read-only views; torch wants its own (writable) copies
+    S = torch.tensor(np.array(p.path_s), dtype=s.dtype)
+    P = torch.tensor(np.array(p.path_xy), dtype=s.dtype)
+    TH = torch.tensor(np.array(p.path_heading), dtype=s.dtype)
     i = torch.clamp(torch.searchsorted(S, s.detach().contiguous()) - 1, 0, len(S) - 2)
     h = S[i + 1] - S[i]
     t = (s - S[i]) / h  # beyond the ends this extrapolates the end segments linearly
