@@ -1,0 +1,141 @@
+"""Algorithm 1 as a particle filter step over a scene window (work in progress: no streaming
+adapters, experiments or recorders yet; see the README).
+
+One :meth:`PredictionFilter.step` at a window:
+
+0. update the ρ posterior with the newly observed pred position (mixture likelihood of the
+   previous step's optimum and satisfied samples, Gaussian kernels of ``obs_sigma_m``);
+1. sample N joint particles from the CVAE;
+2. keep those whose ego trajectory ends within ``keep_tol_m`` of the ego plan (N_s). If fewer
+   than ``min_survivors`` do, keep the ``min_survivors`` closest instead and flag it: the
+   conditional is then approximated by nearest neighbours rather than left empty;
+3. the MPC optimum of the pred given the plan;
+4. add N_opt = round(r · N_s) copies of it;
+5. log-weights -C / T under the IRL cost;
+6. resample N (systematic by default, from the filter's generator).
+
+Without a plan, the ego's own predicted marginal stands in: every sample survives, and the
+MPC plans against the mean of the ego samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from particlepred.evaluation.metrics import path_heading
+from particlepred.geometry.footprint import overlaps
+from particlepred.planning.demos import problems
+from particlepred.planning.features import controls_from_states, cost
+from particlepred.planning.mpc import MPC
+from particlepred.smc.ratio import RatioPosterior
+from particlepred.smc.resampling import ess, normalized, systematic
+
+
+@dataclass
+class StepResult:
+    """What one step returns (pred trajectories are resampled, (N, F, 2))."""
+
+    pred_xy: np.ndarray
+    pred_sd: np.ndarray
+    weights: np.ndarray  # normalised weights before resampling, (N_s + N_opt,)
+    ess: float
+    n_s: int  # samples that satisfied the plan
+    n_kept: int  # samples used (>= n_s when widened)
+    n_opt: int
+    widened: bool
+    collision_rate: float
+    route_probs: np.ndarray
+    rho_mean: float
+    rho_ci90: tuple
+    r: float
+    ratio_updated: bool
+    mpc_fallback: bool
+
+
+class PredictionFilter:
+    """The prediction filter of the paper, one step per 0.2 s window.
+
+    Parameters
+    ----------
+    predictor : CVAEPredictor
+        1 s model (the IRL cost is fitted on 1 s).
+    cost_model : CostModel
+    routeset : RouteSet
+    n_particles : int
+    ratio : RatioPosterior or FixedRatio, optional
+    resampler : callable
+        ``(log_weights, generator, n) -> indices``.
+    seed : int
+        Seeds the filter's numpy and torch generators.
+    """
+
+    def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
+                 seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=0.3, temperature=1.0):
+        self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
+        self.n, self.keep_tol_m, self.min_survivors = n_particles, keep_tol_m, min_survivors
+        self.obs_sigma_m, self.temperature = obs_sigma_m, temperature
+        self.ratio = RatioPosterior() if ratio is None else ratio
+        self.resampler = resampler
+        self.rng = np.random.default_rng(seed)
+        self.torch_generator = torch.Generator().manual_seed(seed)
+        self.mpc = MPC(cost_model, n_steps=predictor.n_future)
+        self._previous = None  # (optimum first step (2,), survivors' first steps (K, 2))
+
+    def _kernel(self, obs, centres):
+        d2 = np.sum((centres - obs) ** 2, axis=-1)
+        return float(np.mean(np.exp(-0.5 * d2 / self.obs_sigma_m**2)) / (2 * np.pi * self.obs_sigma_m**2))
+
+    def step(self, scenes, w, ego_plan=None):
+        """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None."""
+        H = scenes.n_hist
+        one = scenes.take(np.array([w]))
+        obs = one.arrays["pred_xy"][0, H - 1]
+        updated = False
+        if self._previous is not None and np.isfinite(obs).all():
+            opt1, surv1 = self._previous
+            updated = self.ratio.update(self._kernel(obs, opt1[None]), self._kernel(obs, surv1))
+        batch = self.predictor.batch(one, self.routeset, "posterior")
+        out = self.predictor.sample(batch, self.routeset, self.n, self.torch_generator)
+        pred_xy, ego_xy = out["xy"][0, :, 0], out["xy"][0, :, 1]
+        if ego_plan is None:
+            keep = np.arange(self.n)
+            plan = ego_xy.mean(0)
+            n_s = self.n
+        else:
+            plan = np.asarray(ego_plan, dtype=np.float64)
+            miss = np.hypot(*(ego_xy[:, -1] - plan[-1]).T)
+            keep = np.flatnonzero(miss <= self.keep_tol_m)
+            n_s = len(keep)
+            if n_s < self.min_survivors:
+                keep = np.argsort(miss)[: self.min_survivors]
+        route = int(batch.routes[0, 0])
+        (p,), _ = problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route])
+        opt = self.mpc.optimum(p)
+        n_opt = int(round(self.ratio.r * len(keep)))
+        cand = np.concatenate([pred_xy[keep], np.repeat(opt.xy[None], n_opt, 0)], 0)
+        path = self.routeset.paths[route]
+        s, d = path.to_frenet(cand)
+        u = np.stack([controls_from_states(p.s0, p.v0, p.d0, s[k], d[k]) for k in range(len(cand))])
+        c = cost(torch.as_tensor(u), p, self.cost_model.theta, self.cost_model.scales, self.cost_model.v_limit).numpy()
+        logw = np.where(np.isfinite(c), -c / self.temperature, -np.inf)
+        idx = self.resampler(logw, self.rng, self.n)
+        res = cand[idx]
+        now = one.arrays["pred_xy"][0, H - 1]
+        full = np.concatenate([np.broadcast_to(now, (self.n, 1, 2)), res], 1)
+        efull = np.concatenate([one.arrays["ego_xy"][0, H - 1][None], plan], 0)
+        hp = path_heading(full, np.full(self.n, one.arrays["pred_psi"][0, H - 1]))
+        he = path_heading(efull, one.arrays["ego_psi"][0, H - 1])
+        L, W = one.arrays["pred_dims"][0]
+        Le, We = one.arrays["ego_dims"][0]
+        coll = float(overlaps(res, hp, L, W, plan[None], he[None], Le, We).mean())
+        self._previous = (opt.xy[0], pred_xy[keep][:, 0])
+        sd = np.stack(path.to_frenet(res), -1) - np.array([batch.s0[0, 0], 0.0])
+        from particlepred.geometry.route_posterior import route_posterior
+
+        probs, _ = route_posterior(self.routeset, one.arrays["pred_xy"][0, :H])
+        return StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
+                          bool(n_s < self.min_survivors), coll, probs, self.ratio.mean,
+                          self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt.fallback))

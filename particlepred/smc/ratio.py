@@ -1,0 +1,107 @@
+"""The ratio r = N_opt / N_s as a hidden state: a grid posterior over ρ = P(rational).
+
+r = ρ / (1 - ρ) = P_opt / P_s. The paper's text writes r = P_s / P_opt, but its experiment
+(the collision rate falls as r grows) only fits r = P_opt / P_s: more optimal particles, fewer
+collisions. particlepred adopts the latter.
+
+Each new observation of the pred updates the posterior by Bayes' rule with the mixture
+likelihood ρ·L_opt + (1 - ρ)·L_s, where L_opt and L_s are the densities of the observed state
+under the previous step's optimum and under its satisfied samples. A forgetting rate λ mixes a
+little of the prior back in before each update,
+
+    p_{t+1}(ρ) ∝ [(1 - λ) p_t(ρ) + λ p_0(ρ)] · (ρ L_opt + (1 - ρ) L_s),
+
+so the posterior can follow a driver who changes behaviour.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RatioPosterior:
+    """Grid posterior over ρ ∈ [0, 1].
+
+    Parameters
+    ----------
+    n_grid : int
+        Grid points (cell centres).
+    forgetting : float
+        λ in [0, 1).
+    prior : ndarray, optional
+        Prior weights on the grid (default uniform).
+    r_max : float
+        Cap of r = ρ / (1 - ρ) used for N_opt.
+
+    Examples
+    --------
+    >>> post = RatioPosterior()
+    >>> for _ in range(5):
+    ...     _ = post.update(l_opt=2.0, l_s=0.5)
+    >>> bool(post.mean > 0.7), round(float(post.p.sum()), 12)
+    (True, 1.0)
+    """
+
+    def __init__(self, n_grid=201, forgetting=0.02, prior=None, r_max=20.0):
+        self.rho = (np.arange(n_grid) + 0.5) / n_grid
+        p0 = np.ones(n_grid) if prior is None else np.asarray(prior, dtype=np.float64)
+        if p0.shape != (n_grid,) or np.any(p0 < 0) or not np.isfinite(p0).all() or p0.sum() <= 0:
+            raise ValueError("prior must be n_grid non-negative finite weights")
+        if not 0.0 <= forgetting < 1.0:
+            raise ValueError("forgetting must be in [0, 1)")
+        self.p0 = p0 / p0.sum()
+        self.p = self.p0.copy()
+        self.forgetting = forgetting
+        self.r_max = r_max
+
+    def update(self, l_opt, l_s):
+        """Bayes update with the two likelihoods; non-finite or all-zero ones leave p unchanged.
+
+        Returns True when the update was applied (False flags a skipped observation).
+        """
+        if not (np.isfinite(l_opt) and np.isfinite(l_s)) or l_opt < 0 or l_s < 0 or l_opt + l_s <= 0:
+            return False
+        m = max(l_opt, l_s)
+        like = self.rho * (l_opt / m) + (1.0 - self.rho) * (l_s / m)
+        prior = (1.0 - self.forgetting) * self.p + self.forgetting * self.p0
+        post = prior * like
+        self.p = post / post.sum()
+        return True
+
+    @property
+    def mean(self):
+        return float(np.sum(self.rho * self.p))
+
+    @property
+    def map(self):
+        return float(self.rho[np.argmax(self.p)])
+
+    def credible_interval(self, mass=0.9):
+        """Equal-tailed interval of the grid posterior."""
+        c = np.cumsum(self.p)
+        lo = self.rho[np.searchsorted(c, (1 - mass) / 2)]
+        hi = self.rho[min(np.searchsorted(c, 1 - (1 - mass) / 2), len(c) - 1)]
+        return float(lo), float(hi)
+
+    @property
+    def r(self):
+        """r at the posterior mean of ρ, capped at ``r_max``."""
+        m = self.mean
+        return float(min(m / max(1.0 - m, 1e-12), self.r_max))
+
+
+class FixedRatio:
+    """A fixed r for experiments (the paper's sweep); ``update`` is a no-op."""
+
+    def __init__(self, r):
+        if not (np.isfinite(r) and r >= 0):
+            raise ValueError("r must be finite and >= 0")
+        self.r = float(r)
+        rho = r / (1.0 + r)
+        self.mean = self.map = rho
+
+    def update(self, l_opt, l_s):
+        return False
+
+    def credible_interval(self, mass=0.9):
+        return self.mean, self.mean

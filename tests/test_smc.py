@@ -1,0 +1,127 @@
+"""The filter's parts: resamplers, ρ posterior, and the filter step on a real window."""
+
+import numpy as np
+import pytest
+
+from particlepred.smc.ratio import FixedRatio, RatioPosterior
+from particlepred.smc.resampling import ess, from_filterpy, multinomial, normalized, residual, systematic
+
+
+@pytest.mark.parametrize("scheme", [systematic, multinomial, residual])
+def test_resamplers_are_unbiased_and_seeded(scheme):
+    w = np.array([0.5, 0.3, 0.15, 0.05])
+    counts = np.zeros(4)
+    rng = np.random.default_rng(0)
+    for _ in range(4000):
+        counts += np.bincount(scheme(np.log(w), rng, 4), minlength=4)
+    np.testing.assert_allclose(counts / 4000, 4 * w, atol=0.05)  # filterpy's residual gives [2.75, 1.25, 0, 0]
+    a = scheme(np.log(w), np.random.default_rng(7), 50)
+    b = scheme(np.log(w), np.random.default_rng(7), 50)
+    assert np.array_equal(a, b)
+
+
+def test_weights_that_all_underflow_become_uniform():
+    lw = np.full(5, -1e308) * 10  # -inf
+    assert np.allclose(normalized(lw), 0.2) and ess(lw) == pytest.approx(5.0)
+    lw = np.array([-2000.0, -2001.0, -5000.0])  # exp underflows, differences do not
+    w = normalized(lw)
+    assert w[0] == pytest.approx(1 / (1 + np.exp(-1.0))) and np.isfinite(w).all()
+    assert systematic(lw, np.random.default_rng(0), 10).max() <= 1
+
+
+def test_filterpy_adapter_round_trip():
+    from filterpy.monte_carlo import systematic_resample
+
+    fp = from_filterpy(systematic_resample)
+    w = np.log([0.1, 0.2, 0.7])
+    a = fp(w, np.random.default_rng(3))
+    b = fp(w, np.random.default_rng(3))
+    assert np.array_equal(a, b) and a.shape == (3,) and set(a) <= {0, 1, 2}
+
+
+def test_rho_rises_when_the_pred_follows_the_optimum_and_falls_otherwise():
+    up, down = RatioPosterior(), RatioPosterior()
+    means_up, means_down = [], []
+    for _ in range(10):
+        up.update(l_opt=1.0, l_s=0.2)
+        down.update(l_opt=0.2, l_s=1.0)
+        means_up.append(up.mean)
+        means_down.append(down.mean)
+    assert np.all(np.diff(means_up) > 0) and np.all(np.diff(means_down) < 0)
+    assert up.mean > 0.8 and down.mean < 0.2
+    for post in (up, down):
+        assert post.p.sum() == pytest.approx(1.0, abs=1e-12) and (post.p >= 0).all()
+        lo, hi = post.credible_interval()
+        assert lo <= post.mean <= hi
+    assert up.r > 1.0 > down.r
+
+
+def test_forgetting_lets_the_posterior_follow_a_change():
+    sticky, forgetful = RatioPosterior(forgetting=0.0), RatioPosterior(forgetting=0.1)
+    for post in (sticky, forgetful):
+        for _ in range(30):
+            post.update(1.0, 0.1)
+        for _ in range(5):
+            post.update(0.1, 1.0)
+    assert forgetful.mean < sticky.mean
+
+
+def test_bad_likelihoods_are_skipped_and_flagged():
+    post = RatioPosterior()
+    before = post.p.copy()
+    assert not post.update(float("nan"), 1.0) and not post.update(0.0, 0.0) and not post.update(-1.0, 1.0)
+    np.testing.assert_array_equal(post.p, before)
+    assert FixedRatio(1.5).r == 1.5 and FixedRatio(1.0).mean == 0.5
+    with pytest.raises(ValueError):
+        FixedRatio(-1.0)
+
+
+@pytest.fixture(scope="module")
+def stream(ft_files, ft_routes):
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.irl import CostModel
+    from particlepred.resources import models_dir
+    from particlepred.scenes.build import build_scenes
+
+    scenes = build_scenes(ft_files[:1], ft_routes)
+    keys = scenes.pair_keys()
+    ws = np.flatnonzero((keys == keys[0]).all(1))
+    ws = ws[np.argsort(scenes.t0[ws])][:3]
+    return scenes, ws, CVAEPredictor.load(models_dir() / "cvae-ft-1s"), CostModel.load(models_dir() / "irl-ft" / "cost.json")
+
+
+def _filter(stream, ft_routes, **kw):
+    from particlepred.smc.filter import PredictionFilter
+
+    _, _, pred, cm = stream
+    return PredictionFilter(pred, cm, ft_routes, n_particles=200, **kw)
+
+
+def test_filter_step_is_seeded_and_never_emits_nan(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    outs = []
+    for _ in range(2):
+        f = _filter(stream, ft_routes, seed=11)
+        outs.append([f.step(scenes, w, ego_plan=scenes.ego_xy[w, 6:]) for w in ws])
+    for a, b in zip(*outs):
+        np.testing.assert_array_equal(a.pred_xy, b.pred_xy)
+        assert a.rho_mean == b.rho_mean and a.n_opt == b.n_opt
+    last = outs[0][-1]
+    assert last.pred_xy.shape == (200, 5, 2) and np.isfinite(last.pred_xy).all()
+    assert last.ratio_updated and 0 < last.ess <= last.n_kept + last.n_opt
+    assert last.weights.sum() == pytest.approx(1.0)
+
+
+def test_too_few_survivors_keeps_the_nearest_and_flags_it(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    f = _filter(stream, ft_routes, seed=0, min_survivors=15)
+    far_plan = scenes.ego_xy[ws[0], 6:] + 50.0  # no ego sample ends near this
+    r = f.step(scenes, ws[0], ego_plan=far_plan)
+    assert r.widened and r.n_s == 0 and r.n_kept == 15
+    assert np.isfinite(r.pred_xy).all()
+
+
+def test_without_a_plan_the_marginal_stands_in(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    r = _filter(stream, ft_routes, seed=0).step(scenes, ws[0])
+    assert r.n_s == 200 and not r.widened
