@@ -112,8 +112,9 @@ def feature_sums(u, p, v_limit):
 
 
 def controls_from_states(s0, v0, d0, s, d, dt=0.2):
-    """Controls that reproduce recorded arc lengths and offsets (F,) under :func:`rollout`."""
-    v = np.diff(np.concatenate([[s0], s])) / dt
-    a = np.diff(np.concatenate([[v0], v])) / dt
-    w = np.diff(np.concatenate([[d0], d])) / dt
+    """Controls (..., F, 2) that reproduce arc lengths and offsets (..., F) under :func:`rollout`."""
+    s, d = np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64)
+    v = np.diff(s, axis=-1, prepend=np.full(s.shape[:-1] + (1,), s0)) / dt
+    a = np.diff(v, axis=-1, prepend=np.full(v.shape[:-1] + (1,), v0)) / dt
+    w = np.diff(d, axis=-1, prepend=np.full(d.shape[:-1] + (1,), d0)) / dt
     return np.stack([a, w], -1)

@@ -20,6 +20,7 @@ MPC plans against the mean of the ego samples.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +84,7 @@ class PredictionFilter:
         self.torch_generator = torch.Generator().manual_seed(seed)
         self.mpc = MPC(cost_model, n_steps=predictor.n_future)
         self._previous = None  # (optimum first step (2,), survivors' first steps (K, 2))
+        self.timings = {}  # seconds per stage of the last step, for benchmarks/bench_filter.py
 
     def _kernel(self, obs, centres):
         d2 = np.sum((centres - obs) ** 2, axis=-1)
@@ -90,6 +92,12 @@ class PredictionFilter:
 
     def step(self, scenes, w, ego_plan=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None."""
+        tick = [time.perf_counter()]
+
+        def lap(name):
+            tick.append(time.perf_counter())
+            self.timings[name] = tick[-1] - tick[-2]
+
         H = scenes.n_hist
         one = scenes.take(np.array([w]))
         obs = one.arrays["pred_xy"][0, H - 1]
@@ -97,8 +105,11 @@ class PredictionFilter:
         if self._previous is not None and np.isfinite(obs).all():
             opt1, surv1 = self._previous
             updated = self.ratio.update(self._kernel(obs, opt1[None]), self._kernel(obs, surv1))
+        lap("ratio_update")
         batch = self.predictor.batch(one, self.routeset, "posterior")
+        lap("features_and_route_posterior")
         out = self.predictor.sample(batch, self.routeset, self.n, self.torch_generator)
+        lap("cvae_sample")
         pred_xy, ego_xy = out["xy"][0, :, 0], out["xy"][0, :, 1]
         if ego_plan is None:
             keep = np.arange(self.n)
@@ -111,18 +122,22 @@ class PredictionFilter:
             n_s = len(keep)
             if n_s < self.min_survivors:
                 keep = np.argsort(miss)[: self.min_survivors]
+        lap("plan_conditioning")
         route = int(batch.routes[0, 0])
         (p,), _ = problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route])
         opt = self.mpc.optimum(p)
+        lap("mpc")
         n_opt = int(round(self.ratio.r * len(keep)))
         cand = np.concatenate([pred_xy[keep], np.repeat(opt.xy[None], n_opt, 0)], 0)
         path = self.routeset.paths[route]
         s, d = path.to_frenet(cand)
-        u = np.stack([controls_from_states(p.s0, p.v0, p.d0, s[k], d[k]) for k in range(len(cand))])
+        u = controls_from_states(p.s0, p.v0, p.d0, s, d)
         c = cost(torch.as_tensor(u), p, self.cost_model.theta, self.cost_model.scales, self.cost_model.v_limit).numpy()
         logw = np.where(np.isfinite(c), -c / self.temperature, -np.inf)
+        lap("weights")
         idx = self.resampler(logw, self.rng, self.n)
         res = cand[idx]
+        lap("resample")
         now = one.arrays["pred_xy"][0, H - 1]
         full = np.concatenate([np.broadcast_to(now, (self.n, 1, 2)), res], 1)
         efull = np.concatenate([one.arrays["ego_xy"][0, H - 1][None], plan], 0)
@@ -136,6 +151,7 @@ class PredictionFilter:
         from particlepred.geometry.route_posterior import route_posterior
 
         probs, _ = route_posterior(self.routeset, one.arrays["pred_xy"][0, :H])
+        lap("collision_and_outputs")
         return StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
                           bool(n_s < self.min_survivors), coll, probs, self.ratio.mean,
                           self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt.fallback))

@@ -1,0 +1,55 @@
+"""Latency of one filter step at N = 1000, stage by stage, and the CVAE decoder's own forward pass.
+
+Run: ``python benchmarks/bench_filter.py``. Streams the first pairs of the embedded recording
+vehicle_tracks_033 with the ego's recorded future as the plan; medians over the steps.
+"""
+
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from particlepred.geometry.routeset import RouteSet
+from particlepred.learning.predictor import CVAEPredictor
+from particlepred.planning.irl import CostModel
+from particlepred.resources import data_dir, models_dir, routeset_path
+from particlepred.scenes.build import build_scenes
+from particlepred.smc.filter import PredictionFilter
+
+warnings.filterwarnings("ignore")
+N = 1000
+
+
+def main():
+    torch.set_num_threads(2)
+    rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
+    scenes = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs)
+    pred = CVAEPredictor.load(models_dir() / "cvae-ft-1s")
+    f = PredictionFilter(pred, CostModel.load(models_dir() / "irl-ft" / "cost.json"), rs, n_particles=N, seed=0)
+    windows = np.arange(min(60, scenes.n_windows))
+    f.step(scenes, windows[0], scenes.ego_xy[windows[0], 6:])  # warm-up: numba, torch
+    totals, stages = [], {}
+    for w in windows[1:]:
+        t = time.perf_counter()
+        f.step(scenes, w, scenes.ego_xy[w, 6:])
+        totals.append(time.perf_counter() - t)
+        for k, v in f.timings.items():
+            stages.setdefault(k, []).append(v)
+    batch = pred.batch(scenes.take(windows[:1]), rs, "posterior")
+    x, surr, mask = pred.tensors(batch)
+    g = torch.Generator().manual_seed(0)
+    dec = []
+    for _ in range(50):
+        t = time.perf_counter()
+        pred.model.sample(x, surr, mask, N, g)
+        dec.append(time.perf_counter() - t)
+    p50 = np.median(totals)
+    print(f"filter step, N = {N}: p50 {1e3 * p50:.1f} ms, p90 {1e3 * np.percentile(totals, 90):.1f} ms over {len(totals)} steps")
+    for k, v in stages.items():
+        print(f"  {k:<30} {1e3 * np.median(v):7.2f} ms")
+    print(f"CVAE decoder forward, N = {N}: {1e3 * np.median(dec):.2f} ms; step / decoder = {p50 / np.median(dec):.1f}")
+
+
+if __name__ == "__main__":
+    main()
