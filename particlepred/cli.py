@@ -130,6 +130,7 @@ def cmd_train(args):
     from particlepred.learning.train import TrainConfig, train_cvae
 
     rs = _load_routes(args)
+    _check_entrance(rs, args.exclude_entrance)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
     if args.val_files:
@@ -175,7 +176,10 @@ def cmd_evaluate(args):
             f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s "
             f"(pass --horizon {pred.n_future * 0.2:g})"
         )
+    if args.irl and pred.n_future != 5:
+        raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
     rs = _load_routes(args)
+    _check_entrance(rs, args.entrance)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
     scenes = _scenes_for(args, files, rs, pred.n_future)
@@ -188,8 +192,6 @@ def cmd_evaluate(args):
         from particlepred.planning.irl import CostModel
         from particlepred.viz import plot_cost_check
 
-        if pred.n_future != 5:
-            raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
         # the pred's path is the route posterior's choice, as for the CVAE
         planning = evaluate_mpc(CostModel.load(args.irl), scenes, rs, routes=samples["routes"][:, 0], examples=3)
         result["methods"]["mpc"] = planning["method"]
@@ -242,10 +244,30 @@ def cmd_fit_irl(args):
           f"(hand-set {model.meta['heldout_loglik_handset']:.3f}, shuffled {model.meta['heldout_loglik_shuffled']:.3f}) -> {args.out}")
 
 
-def _data_args(p, required=True):
+def _int_at_least(low):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _check_entrance(rs, entrance):
+    entries = sorted({int(p.lanelets[0]) for p in rs.paths})
+    if entrance is not None and int(entrance) not in entries:
+        raise ParticlepredError(f"{entrance} is not an entrance of {rs.scenario}; entrances: {entries}")
+
+
+def _data_args(p, required=True, files_required=False):
     p.add_argument("--data-dir", required=required, help="dataset root with maps/ and recorded_trackfiles/")
     p.add_argument("--scenario", default="DR_USA_Roundabout_FT", help="for example DR_USA_Roundabout_FT")
-    p.add_argument("--files", default=None, help="recordings, e.g. 000-029 or 036,040 (default: all)")
+    p.add_argument("--files", default=None, required=files_required,
+                   help="recordings, e.g. 000-029 or 036,040" + ("" if files_required else " (default: all)"))
 
 
 def build_parser():
@@ -267,25 +289,25 @@ def build_parser():
     p.set_defaults(func=cmd_scenes)
 
     p = sub.add_parser("train", help="train the CVAE")
-    _data_args(p)
+    _data_args(p, files_required=True)
     p.add_argument("--out", required=True, help="model folder, e.g. models/cvae-ft-1s")
     p.add_argument("--val-files", help="validation recordings (default: the last 1/8 of --files)")
     p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--exclude-entrance", type=int, help="leave out windows whose ego enters from this lanelet")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=400)
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--epochs", type=_int_at_least(1), default=400)
     p.add_argument("--beta", type=float, default=0.1, help="KL weight")
     p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("fit-irl", help="fit the IRL cost (Laplace max-ent IRL) on the pred vehicles")
-    _data_args(p)
+    _data_args(p, files_required=True)
     p.add_argument("--out", required=True, help="cost file (.json), e.g. models/irl-ft/cost.json")
     p.add_argument("--json", help="write the fit report here")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
-    p.add_argument("--stride", type=int, default=3, help="use every n-th window (they overlap)")
+    p.add_argument("--stride", type=_int_at_least(1), default=3, help="use every n-th window (they overlap)")
     p.set_defaults(func=cmd_fit_irl)
 
     p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
@@ -295,8 +317,8 @@ def build_parser():
     p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s (default 1)")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--entrance", type=int, help="only windows whose ego enters from this lanelet")
-    p.add_argument("--n-samples", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-samples", type=_int_at_least(6), default=100, help="CVAE samples (>= 6: minADE uses 6)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
     p.add_argument("--figure", help="PNG of a few windows with their samples")
     p.add_argument("--card", action="store_true", help="write these results into the model card")
     p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")

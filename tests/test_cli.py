@@ -99,8 +99,10 @@ def test_evaluate_json_contract(tmp_path):
         for key in ("rmse", "rmse_std"):
             assert set(m[key]) == {"ego", "pred"} and all(len(v) == 5 for v in m[key].values())
         assert set(m["min_ade"]) == {"ego", "pred"} and 0.0 <= m["collision_rate"] <= 1.0
-    # a point method's minADE is its own ADE
+    # a point method's minADE is the ADE of its single prediction: CV's is worse than the KF's,
+    # and an average error never exceeds the RMSE at the last step of a growing error
     assert r["methods"]["cv"]["min_ade"]["pred"] > r["methods"]["kf_ca"]["min_ade"]["pred"]
+    assert r["methods"]["kf_ca"]["min_ade"]["pred"] <= r["methods"]["kf_ca"]["rmse"]["pred"][-1]
 
 
 def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
@@ -109,3 +111,29 @@ def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
     r = run("evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-3s"),
             "--horizon", "1", "--json", str(tmp_path / "e.json"))
     assert r.returncode == 2 and "predicts 3 s" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["evaluate", "--n-samples", "0"], ["evaluate", "--seed", "-1"], ["train", "--epochs", "0"],
+    ["fit-irl", "--stride", "0"], ["evaluate", "--entrance", "99999"], ["train", "--exclude-entrance", "5"],
+])
+def test_bad_arguments_exit_2_without_traceback(tmp_path, args):
+    from particlepred.resources import models_dir
+
+    base = {"evaluate": ["--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s")],
+            "train": ["--data-dir", str(data_dir()), "--files", "033-034", "--out", str(tmp_path / "m")],
+            "fit-irl": ["--data-dir", str(data_dir()), "--files", "033-034", "--out", str(tmp_path / "c.json")]}
+    r = run(args[0], *base[args[0]], *args[1:])
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.strip()
+
+
+def test_train_and_fit_irl_require_files(tmp_path):
+    for cmd in ("train", "fit-irl"):
+        r = run(cmd, "--data-dir", str(data_dir()), "--out", str(tmp_path / "x"))
+        assert r.returncode == 2 and "--files" in r.stderr
+
+
+def test_json_to_a_directory_is_one_line(tmp_path):
+    r = run("scenes", "--data-dir", str(data_dir()), "--files", "033", "--out", str(tmp_path / "s.npz"),
+            "--json", str(tmp_path))
+    assert r.returncode == 2 and "is a directory" in r.stderr and "Traceback" not in r.stderr

@@ -121,3 +121,24 @@ def test_shipped_models_load_and_sample(folder, steps, embedded, ft_routes):
     sub = va.take(np.arange(3))
     out = pred.sample(pred.batch(sub, ft_routes, "posterior"), ft_routes, 4, torch.Generator().manual_seed(0))
     assert out["xy"].shape == (3, 4, 2, steps, 2) and np.isfinite(out["xy"]).all()
+
+
+def test_inference_never_reads_the_future(embedded, ft_routes):
+    """Scramble every future-derived array of the windows: the samples must not change."""
+    pred = CVAEPredictor.load(SHIPPED_1S)
+    _, va = embedded
+    sub = va.take(np.arange(6))
+    arrays = {k: v.copy() for k, v in sub.arrays.items()}
+    rng = np.random.default_rng(0)
+    H = sub.n_hist
+    for role in ("ego", "pred"):
+        for key in (f"{role}_xy", f"{role}_v", f"{role}_psi", f"{role}_sd"):
+            arrays[key][:, H:] = rng.normal(size=arrays[key][:, H:].shape) * 50
+        arrays[f"{role}_route"] = rng.integers(0, len(ft_routes), len(sub.file))
+        arrays[f"{role}_routes"] = rng.random(arrays[f"{role}_routes"].shape) > 0.5
+    for key in ("t_ego", "t_pred", "s0_ego", "s0_pred"):
+        arrays[key] = rng.normal(size=arrays[key].shape) * 10
+    scrambled = type(sub)(arrays, sub.meta)
+    a = pred.sample(pred.batch(sub, ft_routes, "posterior"), ft_routes, 5, torch.Generator().manual_seed(0))
+    b = pred.sample(pred.batch(scrambled, ft_routes, "posterior"), ft_routes, 5, torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(a["xy"], b["xy"])

@@ -160,6 +160,16 @@ def test_shipped_theta_beats_both_references():
     assert obj["train_files"][-1] == "vehicle_tracks_027"
 
 
-def test_speed_limit_is_a_high_quantile_of_ring_speeds(scenes):
+def test_speed_limit_is_the_85th_percentile_of_pred_speeds(scenes):
     v = np.hypot(*scenes.pred_v[:, 5].T)
-    assert np.median(v) < speed_limit(scenes) < v.max()
+    assert speed_limit(scenes) == pytest.approx(np.quantile(v, 0.85))
+
+
+def test_shipped_theta_explains_unseen_demonstrations_better_than_hand_set(ft_files, ft_routes, cost_model):
+    """Recomputed on both embedded test recordings (every 3rd window), not read from the file."""
+    both = build_scenes(ft_files, ft_routes)
+    P, U = problems(both, ft_routes, windows=np.arange(0, both.n_windows, 3))
+    g, h = derivatives(P, U, cost_model.v_limit)
+    fitted = float(laplace_loglik(cost_model.theta, g, h, cost_model.scales))
+    handset = float(laplace_loglik(np.ones(len(FEATURES)), g, h, cost_model.scales))
+    assert fitted > handset

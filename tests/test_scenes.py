@@ -68,7 +68,7 @@ def test_summary_on_embedded_data(scenes, ft_routes):
     assert s["frenet_roundtrip_max_m"] < 1e-3
     assert 0.0 <= s["route_top1_accuracy"]["pred"] <= 1.0
     assert 0.0 < s["refpath_offset_m"]["p50"] < s["refpath_offset_m"]["p95"] < 3.0
-    # the recorded futures never overlap (DESIGN: a collision is a prediction property)
+    # the recorded futures never overlap: a collision among predictions is a prediction property
     assert s["gt_min_gap_m"] > 0
 
 

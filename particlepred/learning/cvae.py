@@ -6,7 +6,8 @@ X is the conditioning (both histories in their own frames, Frenet states, path c
 the surrounding vehicles as a set); Y the joint future residual in (s, d), normalised per
 coordinate. The surrounding vehicles go through a shared per-vehicle MLP and a masked max-pool
 (a permutation-invariant set encoder), so their number and order do not matter; dropout
-regularises, because a naive interaction input overfits at 1 s (DESIGN.md). Only the decoder
+regularises, because a naive interaction input overfits at 1 s (measured in the project's
+design notes, and again here: see the README). Only the decoder
 runs at test time, with z ~ N(0, I) drawn from the caller's ``torch.Generator``.
 """
 
@@ -29,7 +30,7 @@ class CVAEConfig:
     hidden: int = 128
     surr_hidden: int = 32
     dropout: float = 0.1
-    beta: float = 0.5
+    beta: float = 0.1
     use_surr: bool = True
 
     def as_dict(self):

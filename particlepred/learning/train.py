@@ -24,7 +24,7 @@ from particlepred.learning.predictor import CVAEPredictor
 class TrainConfig:
     """Optimisation settings."""
 
-    epochs: int = 300
+    epochs: int = 400
     batch_size: int = 128
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -32,7 +32,7 @@ class TrainConfig:
     seed: int = 0
     z_dim: int = 8
     hidden: int = 128
-    beta: float = 0.5
+    beta: float = 0.1
     dropout: float = 0.1
     use_surr: bool = True
     frames: str = "posterior"
@@ -113,6 +113,10 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
             bad += 1
         if bad >= config.patience or (max_seconds and time.time() - t0 > max_seconds):
             break
+    if best_state is None:
+        from particlepred.errors import ParticlepredError
+
+        raise ParticlepredError("training never reached a finite validation loss (check the data and --epochs)")
     model.load_state_dict(best_state)
     hist["seconds"] = time.time() - t0
     hist["epochs_run"] = len(hist["val"])

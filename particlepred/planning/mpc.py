@@ -141,6 +141,8 @@ class MPC:
                     status = self.problem.status
                     break
                 cand = np.stack([self.a.value, self.lat.value], -1)
+                if np.max(np.abs(cand - best)) < 1e-5:
+                    break  # converged: the subproblem's optimum is the current iterate
                 c = self.true_cost(cand, p)
                 if c < best_c - 1e-9:
                     gain = best_c - c

@@ -29,7 +29,8 @@ from particlepred.geometry.refine import route_sets
 
 @dataclass(frozen=True)
 class Criteria:
-    """Pair-selection thresholds (defaults follow ``DESIGN.md``)."""
+    """Pair-selection thresholds (defaults: the straightforward selection the project's design
+    notes measured, about 1,900 FT pairs in 46 recordings)."""
 
     cross_tol_m: float = 1.0
     pred_arrival_max_s: float = 4.0
