@@ -263,6 +263,52 @@ def _check_entrance(rs, entrance):
         raise ParticlepredError(f"{entrance} is not an entrance of {rs.scenario}; entrances: {entries}")
 
 
+def cmd_stream(args):
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.irl import CostModel
+    from particlepred.smc.filter import PredictionFilter
+    from particlepred.viz import plot_rho_history, save_figure
+
+    pred = CVAEPredictor.load(args.model)
+    if pred.n_future != 5:
+        raise ParticlepredError("the filter runs on the 1 s horizon its IRL cost was fitted for")
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)[:1]
+    scenes = _scenes_for(args, files, rs, 5)
+    if scenes.n_windows == 0:
+        raise ParticlepredError(f"{files[0]}: no interacting pairs to stream")
+    keys = scenes.pair_keys()
+    pairs, counts = np.unique(keys, axis=0, return_counts=True)
+    if args.pair:
+        ego, prd = (int(v) for v in args.pair.split(","))
+        sel = np.flatnonzero((pairs[:, 1] == ego) & (pairs[:, 2] == prd))
+        if not len(sel):
+            raise ParticlepredError(f"{files[0]}: no pair with ego {ego} and pred {prd}")
+        pair = pairs[sel[0]]
+    else:  # the longest stream
+        pair = pairs[np.argmax(counts)]
+    ws = np.flatnonzero((keys == pair).all(1))
+    ws = ws[np.argsort(scenes.t0[ws])]
+    f = PredictionFilter(pred, CostModel.load(args.irl), rs, n_particles=args.n_particles, seed=args.seed)
+    steps, posts = [], []
+    for w in ws:
+        r = f.step(scenes, w, ego_plan=scenes.ego_xy[w, scenes.n_hist:])
+        steps.append({"t": round(float(scenes.t0[w] - scenes.t0[ws[0]]) * 0.1, 6), "rho_mean": r.rho_mean,
+                      "rho_ci90": list(r.rho_ci90), "r": r.r, "n_s": r.n_s, "n_opt": r.n_opt, "ess": r.ess,
+                      "collision_rate": r.collision_rate, "widened": r.widened, "mpc_fallback": r.mpc_fallback})
+        posts.append(f.ratio.p.copy())
+        print(f"t={steps[-1]['t']:4.1f} s  rho {r.rho_mean:.3f} [{r.rho_ci90[0]:.3f}, {r.rho_ci90[1]:.3f}]  "
+              f"N_s {r.n_s:4d}  N_opt {r.n_opt:4d}  ESS {r.ess:7.1f}  collision {r.collision_rate:.3f}")
+    out = {"scenario": args.scenario, "file": os.path.basename(files[0]), "ego_id": int(pair[1]), "pred_id": int(pair[2]),
+           "steps": steps}
+    if args.json:
+        write_json(out, args.json)
+    if args.figure:
+        save_figure(plot_rho_history(steps, posteriors=posts, title=f"{out['file']}: ego {pair[1]}, pred {pair[2]}"), args.figure)
+
+
 def _data_args(p, required=True, files_required=False):
     p.add_argument("--data-dir", required=required, help="dataset root with maps/ and recorded_trackfiles/")
     p.add_argument("--scenario", default="DR_USA_Roundabout_FT", help="for example DR_USA_Roundabout_FT")
@@ -324,6 +370,18 @@ def build_parser():
     p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
     p.add_argument("--cost-figure", help="PNG comparing optimal, recorded and colliding futures with their costs")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")
+    _data_args(p, files_required=True)
+    p.add_argument("--model", required=True, help="1 s CVAE model folder")
+    p.add_argument("--irl", required=True, help="IRL cost file")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--pair", help="EGO,PRED track ids (default: the longest stream of the first recording)")
+    p.add_argument("--n-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--json", help="per-step history")
+    p.add_argument("--figure", help="PNG of the rho posterior along the stream")
+    p.set_defaults(func=cmd_stream)
 
     p = sub.add_parser("demo", help="run on the embedded recordings and write figures")
     _data_args(p, required=False)

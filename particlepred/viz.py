@@ -151,3 +151,23 @@ def plot_cost_check(scenes, examples):
         ax.legend(fontsize=7)
     fig.suptitle("IRL cost of optimal, rational and irrational futures of the pred")
     return fig
+
+
+def plot_rho_history(steps, rho_grid=None, posteriors=None, title=""):
+    """ρ = P(rational) along a stream: mean and 90 % interval, with the grid posterior as an image."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    t = np.array([s["t"] for s in steps])
+    if posteriors is not None and len(posteriors):
+        P = np.array(posteriors).T
+        ax.imshow(P, origin="lower", aspect="auto", cmap="Greys", extent=[t[0] - 0.1, t[-1] + 0.1, 0, 1], alpha=0.6)
+    lo = [s["rho_ci90"][0] for s in steps]
+    hi = [s["rho_ci90"][1] for s in steps]
+    ax.fill_between(t, lo, hi, color="tab:blue", alpha=0.2, label="90 % credible interval")
+    ax.plot(t, [s["rho_mean"] for s in steps], "-o", color="tab:blue", ms=3, label="posterior mean of ρ")
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("time in the stream [s]")
+    ax.set_ylabel("ρ = P(rational)")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_title(title or "posterior of ρ, r = ρ / (1 − ρ)")
+    return fig

@@ -137,3 +137,20 @@ def test_json_to_a_directory_is_one_line(tmp_path):
     r = run("scenes", "--data-dir", str(data_dir()), "--files", "033", "--out", str(tmp_path / "s.npz"),
             "--json", str(tmp_path))
     assert r.returncode == 2 and "is a directory" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_stream_json_contract(tmp_path):
+    from particlepred.resources import models_dir
+
+    js = tmp_path / "s.json"
+    rc = main(["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+               "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--n-particles", "100", "--json", str(js),
+               "--figure", str(tmp_path / "rho.png")])
+    assert rc == 0 and (tmp_path / "rho.png").exists()
+    steps = json.loads(js.read_text())["steps"]
+    assert len(steps) > 3
+    for s in steps:
+        assert {"t", "rho_mean", "rho_ci90", "r", "n_s", "n_opt", "ess", "collision_rate"} <= set(s)
+        lo, hi = s["rho_ci90"]
+        assert 0 <= lo <= s["rho_mean"] <= hi <= 1 and s["r"] >= 0 and s["ess"] > 0
+    assert [s["t"] for s in steps] == sorted(s["t"] for s in steps)
