@@ -114,6 +114,19 @@ def cmd_demo(args):
         print(f"  figure: {out}")
     write_json(s, os.path.join(args.out_dir, "summary.json"))
     print(f"  summary: {os.path.join(args.out_dir, 'summary.json')}")
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.resources import models_dir
+    from particlepred.viz import plot_rho_history
+
+    model, cost = models_dir() / "cvae-ft-1s", models_dir() / "irl-ft" / "cost.json"
+    if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and model.exists() and cost.exists():
+        first = scenes.subset_files(scenes.meta["files"][:1])
+        print(f"prediction filter (N = 1000) along the longest pair of {first.meta['files'][0]}, ego plan = its recorded future:")
+        out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), cost)
+        write_json(out, os.path.join(args.out_dir, "stream.json"))
+        fig = plot_rho_history(out["steps"], posteriors=posts, title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}")
+        save_figure(fig, os.path.join(args.out_dir, "rho.png"))
+        print(f"  rho posterior figure: {os.path.join(args.out_dir, 'rho.png')}")
 
 
 def _scenes_for(args, files, routes, n_future):
@@ -263,11 +276,40 @@ def _check_entrance(rs, entrance):
         raise ParticlepredError(f"{entrance} is not an entrance of {rs.scenario}; entrances: {entries}")
 
 
+def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=0, quiet=False):
+    """Run the filter along one pair of ``scenes`` (default: the longest stream)."""
+    from particlepred.planning.irl import CostModel
+    from particlepred.smc.filter import PredictionFilter
+
+    keys = scenes.pair_keys()
+    pairs, counts = np.unique(keys, axis=0, return_counts=True)
+    if pair is not None:
+        sel = np.flatnonzero((pairs[:, 1] == pair[0]) & (pairs[:, 2] == pair[1]))
+        if not len(sel):
+            raise ParticlepredError(f"no pair with ego {pair[0]} and pred {pair[1]}")
+        chosen = pairs[sel[0]]
+    else:
+        chosen = pairs[np.argmax(counts)]
+    ws = np.flatnonzero((keys == chosen).all(1))
+    ws = ws[np.argsort(scenes.t0[ws])]
+    f = PredictionFilter(pred, CostModel.load(cost_path), rs, n_particles=n_particles, seed=seed)
+    steps, posts = [], []
+    for w in ws:
+        r = f.step(scenes, w, ego_plan=scenes.ego_xy[w, scenes.n_hist:])
+        steps.append({"t": round(float(scenes.t0[w] - scenes.t0[ws[0]]) * 0.1, 6), "rho_mean": r.rho_mean,
+                      "rho_ci90": list(r.rho_ci90), "r": r.r, "n_s": r.n_s, "n_opt": r.n_opt, "ess": r.ess,
+                      "collision_rate": r.collision_rate, "widened": r.widened, "mpc_fallback": r.mpc_fallback})
+        posts.append(f.ratio.p.copy())
+        if not quiet:
+            print(f"  t={steps[-1]['t']:4.1f} s  rho {r.rho_mean:.3f} [{r.rho_ci90[0]:.3f}, {r.rho_ci90[1]:.3f}]  "
+                  f"N_s {r.n_s:4d}  N_opt {r.n_opt:4d}  ESS {r.ess:7.1f}  collision {r.collision_rate:.3f}")
+    out = {"file": scenes.meta["files"][int(chosen[0])], "ego_id": int(chosen[1]), "pred_id": int(chosen[2]), "steps": steps}
+    return out, posts
+
+
 def cmd_stream(args):
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
-    from particlepred.planning.irl import CostModel
-    from particlepred.smc.filter import PredictionFilter
     from particlepred.viz import plot_rho_history, save_figure
 
     pred = CVAEPredictor.load(args.model)
@@ -279,34 +321,20 @@ def cmd_stream(args):
     scenes = _scenes_for(args, files, rs, 5)
     if scenes.n_windows == 0:
         raise ParticlepredError(f"{files[0]}: no interacting pairs to stream")
-    keys = scenes.pair_keys()
-    pairs, counts = np.unique(keys, axis=0, return_counts=True)
+    pair = None
     if args.pair:
-        ego, prd = (int(v) for v in args.pair.split(","))
-        sel = np.flatnonzero((pairs[:, 1] == ego) & (pairs[:, 2] == prd))
-        if not len(sel):
-            raise ParticlepredError(f"{files[0]}: no pair with ego {ego} and pred {prd}")
-        pair = pairs[sel[0]]
-    else:  # the longest stream
-        pair = pairs[np.argmax(counts)]
-    ws = np.flatnonzero((keys == pair).all(1))
-    ws = ws[np.argsort(scenes.t0[ws])]
-    f = PredictionFilter(pred, CostModel.load(args.irl), rs, n_particles=args.n_particles, seed=args.seed)
-    steps, posts = [], []
-    for w in ws:
-        r = f.step(scenes, w, ego_plan=scenes.ego_xy[w, scenes.n_hist:])
-        steps.append({"t": round(float(scenes.t0[w] - scenes.t0[ws[0]]) * 0.1, 6), "rho_mean": r.rho_mean,
-                      "rho_ci90": list(r.rho_ci90), "r": r.r, "n_s": r.n_s, "n_opt": r.n_opt, "ess": r.ess,
-                      "collision_rate": r.collision_rate, "widened": r.widened, "mpc_fallback": r.mpc_fallback})
-        posts.append(f.ratio.p.copy())
-        print(f"t={steps[-1]['t']:4.1f} s  rho {r.rho_mean:.3f} [{r.rho_ci90[0]:.3f}, {r.rho_ci90[1]:.3f}]  "
-              f"N_s {r.n_s:4d}  N_opt {r.n_opt:4d}  ESS {r.ess:7.1f}  collision {r.collision_rate:.3f}")
-    out = {"scenario": args.scenario, "file": os.path.basename(files[0]), "ego_id": int(pair[1]), "pred_id": int(pair[2]),
-           "steps": steps}
+        try:
+            pair = tuple(int(v) for v in args.pair.split(","))
+            assert len(pair) == 2
+        except (ValueError, AssertionError):
+            raise ParticlepredError(f"--pair {args.pair!r}: expected EGO,PRED track ids") from None
+    out, posts = _stream_pair(scenes, rs, pred, args.irl, pair, args.n_particles, args.seed)
+    out["scenario"] = args.scenario
     if args.json:
         write_json(out, args.json)
     if args.figure:
-        save_figure(plot_rho_history(steps, posteriors=posts, title=f"{out['file']}: ego {pair[1]}, pred {pair[2]}"), args.figure)
+        save_figure(plot_rho_history(out["steps"], posteriors=posts,
+                                     title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}"), args.figure)
 
 
 def _data_args(p, required=True, files_required=False):

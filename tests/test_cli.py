@@ -30,6 +30,9 @@ def test_demo_writes_figure_and_summary(tmp_path):
     assert rc == 0
     assert (tmp_path / "scene.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "summary.json").read_text())["n_pairs"] == 81
+    steps = json.loads((tmp_path / "stream.json").read_text())["steps"]
+    assert len(steps) > 3 and all(0.0 <= s["rho_mean"] <= 1.0 for s in steps)
+    assert (tmp_path / "rho.png").stat().st_size > 10_000
 
 
 def _dataset_copy(tmp_path):
