@@ -94,3 +94,16 @@ def test_round_trip_on_shipped_ft_paths(ft_routes):
         back, _ = path.to_cartesian(s2, d2)
         worst = max(worst, np.hypot(*(back - xy).T).max())
     assert worst < 1e-9
+
+
+def test_the_foot_point_is_the_nearest_point_of_the_path(ft_routes):
+    """A round trip is exact for any root; this checks that the root found is the closest one."""
+    rng = np.random.default_rng(2)
+    for path in ft_routes.paths[::7]:
+        dense, _ = path.to_cartesian(np.linspace(0, path.length, int(path.length / 0.01)))
+        s = rng.uniform(1, path.length - 1, 300)
+        d = rng.uniform(-2.5, 2.5, 300)
+        pts, _ = path.to_cartesian(s, d)
+        _, d2 = path.to_frenet(pts)
+        nearest = np.sqrt(((pts[:, None] - dense[None]) ** 2).sum(-1)).min(1)
+        np.testing.assert_allclose(np.abs(d2), nearest, atol=0.02)
