@@ -1,0 +1,68 @@
+"""Observations and tracker adapters; the step recorder."""
+
+import numpy as np
+import pytest
+
+from particlepred.adapters import Observation, from_filterpy_ca, from_interaction_row, to_filterpy_ca
+from particlepred.evaluation.baselines import KFConfig, _kalman
+from particlepred.smc.recorder import Recorder
+
+
+def test_filterpy_round_trip():
+    kf = _kalman(KFConfig())
+    ob = Observation(1.0, 5, 1000.0, 990.0, 3.0, -4.0, 0.0, 4.6, 1.8, np.diag([0.04, 0.09]))
+    to_filterpy_ca(ob, kf)
+    back = from_filterpy_ca(kf, ob.t, ob.track_id, ob.length, ob.width)
+    assert (back.x, back.y, back.vx, back.vy) == (ob.x, ob.y, ob.vx, ob.vy)
+    np.testing.assert_array_equal(back.covariance, ob.covariance)
+    assert back.heading == pytest.approx(np.arctan2(-4.0, 3.0))
+    # after a filterpy predict the adapter reads the moved state
+    kf.predict()
+    moved = from_filterpy_ca(kf, 1.2, 5, 4.6, 1.8)
+    assert moved.x == pytest.approx(1000.0 + 3.0 * 0.2) and moved.y == pytest.approx(990.0 - 4.0 * 0.2)
+
+
+def test_wrong_filter_shape_is_refused():
+    from filterpy.kalman import KalmanFilter
+
+    with pytest.raises(ValueError, match="6-state"):
+        from_filterpy_ca(KalmanFilter(dim_x=4, dim_z=2), 0.0, 1, 4.0, 2.0)
+
+
+def test_interaction_row_matches_the_reader(ft_files):
+    import csv
+
+    from particlepred.io import read_tracks
+
+    with open(ft_files[0]) as fh:
+        row = next(csv.DictReader(fh))
+    ob = from_interaction_row(row)
+    tr = read_tracks(ft_files[0]).tracks[ob.track_id]
+    assert ob.t == pytest.approx(tr.t[0]) and (ob.x, ob.y) == (tr.xy[0, 0], tr.xy[0, 1]) and ob.length == tr.length
+
+
+@pytest.mark.parametrize("change, word", [({"x": float("nan")}, "x"), ({"width": 0.0}, "size"),
+                                          ({"covariance": np.array([[1.0, 0.0], [0.0, -1.0]])}, "covariance")])
+def test_odd_observations_are_described_not_raised(change, word):
+    base = dict(t=0.0, track_id=1, x=0.0, y=0.0, vx=1.0, vy=0.0, heading=0.0, length=4.0, width=2.0)
+    base.update(change)
+    assert word in Observation(**base).problem()
+
+
+def test_recorder_exports():
+    class R:
+        rho_mean, rho_ci90, n_s = 0.3, (0.1, 0.6), 50
+        pred_xy = np.ones((4, 5, 2))
+
+    rec = Recorder(["rho_mean", "rho_ci90", "n_s", "mean_prediction"])
+    for k in range(3):
+        rec.record(0.2 * k, R())
+    out = rec.to_numpy()
+    assert out["rho_ci90"].shape == (3, 2) and out["mean_prediction"].shape == (3, 5, 2)
+    with pytest.raises(ValueError, match="unknown"):
+        Recorder(["nope"])
+    import pandas as pd  # in the test extra; the library itself only needs it for to_pandas()
+
+    df = rec.to_pandas()
+    assert len(df) == 3 and "rho_ci90_1" in df.columns and isinstance(df, pd.DataFrame)
+    assert df["n_s"].tolist() == [50, 50, 50]
