@@ -125,3 +125,46 @@ def test_without_a_plan_the_marginal_stands_in(stream, ft_routes):
     scenes, ws, _, _ = stream
     r = _filter(stream, ft_routes, seed=0).step(scenes, ws[0])
     assert r.n_s == 200 and not r.widened
+
+
+def test_streaming_observations_match_the_scene_window(stream, ft_routes, ft_files):
+    """Feeding the recorded rows as Observations gives the same step as the scene window."""
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import ObservationBuffer
+
+    scenes, ws, _, _ = stream
+    w = ws[0]
+    H = scenes.n_hist
+    buf = ObservationBuffer()
+    a = scenes.arrays
+    for k in range(H):
+        t = (a["t0"][w] - 2 * (H - 1 - k)) / 10.0
+        for role in ("ego", "pred"):
+            assert buf.add(Observation(t, int(a[f"{role}_id"][w]), *a[f"{role}_xy"][w, k], *a[f"{role}_v"][w, k],
+                                       a[f"{role}_psi"][w, k], *a[f"{role}_dims"][w])) is None
+        assert (buf.window(int(a["ego_id"][w]), int(a["pred_id"][w])) is None) == (k < H - 1)
+    one = scenes.take(np.array([w]))
+    # surrounding vehicles are not in this buffer: compare without them
+    one.arrays["surr_xy"][:] = np.nan
+    one.arrays["surr_dims"][:] = np.nan
+    f1, f2 = _filter(stream, ft_routes, seed=4), _filter(stream, ft_routes, seed=4)
+    plan = a["ego_xy"][w, H:]
+    r1 = f1.step(one, 0, ego_plan=plan)
+    r2 = f2.update(buf, int(a["ego_id"][w]), int(a["pred_id"][w]), ego_plan=plan)
+    np.testing.assert_allclose(r1.pred_xy, r2.pred_xy, atol=1e-9)
+    assert f2.predict() is r2.pred_xy
+
+
+def test_odd_observations_are_flagged_and_the_stream_carries_on():
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import ObservationBuffer
+
+    buf = ObservationBuffer()
+    ok = Observation(0.0, 1, 0.0, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)
+    assert buf.add(ok) is None
+    assert "not finite" in buf.add(Observation(0.2, 1, float("nan"), 0.0, 1.0, 0.0, 0.0, 4.0, 2.0))
+    assert "not after" in buf.add(Observation(0.0, 1, 0.1, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0))
+    assert buf.add(Observation(0.2, 1, 0.2, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None
+    assert len(buf.tracks[1]) == 2
+    # a gap restarts the history instead of pretending the points are 0.2 s apart
+    assert buf.add(Observation(1.0, 1, 1.0, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None and len(buf.tracks[1]) == 1

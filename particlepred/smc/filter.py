@@ -1,5 +1,6 @@
-"""Algorithm 1 as a particle filter step over a scene window (work in progress: no streaming
-adapters, experiments or recorders yet; see the README).
+"""Algorithm 1 as a particle filter step over a scene window, or over a stream of observations
+through :class:`~particlepred.smc.stream.ObservationBuffer` and the filterpy-style verbs
+``update`` / ``predict`` (the paper's experiments are not built yet; see the README).
 
 One :meth:`PredictionFilter.step` at a window:
 
@@ -85,6 +86,21 @@ class PredictionFilter:
         self.mpc = MPC(cost_model, n_steps=predictor.n_future)
         self._previous = None  # (optimum first step (2,), survivors' first steps (K, 2))
         self.timings = {}  # seconds per stage of the last step, for benchmarks/bench_filter.py
+        self.last = None  # the last StepResult
+
+    # -- filterpy-style verbs -----------------------------------------------------------------
+    def update(self, buffer, ego_id, pred_id, ego_plan=None):
+        """Step on the newest observations in ``buffer`` (an :class:`~particlepred.smc.stream.
+        ObservationBuffer`); returns the StepResult, or None while a history is incomplete."""
+        window = buffer.window(ego_id, pred_id)
+        if window is None:
+            return None
+        self.last = self.step(window, 0, ego_plan)
+        return self.last
+
+    def predict(self):
+        """The last prediction: resampled pred trajectories (N, F, 2), or None before the first."""
+        return None if self.last is None else self.last.pred_xy
 
     def _kernel(self, obs, centres):
         d2 = np.sum((centres - obs) ** 2, axis=-1)
@@ -152,6 +168,7 @@ class PredictionFilter:
 
         probs, _ = route_posterior(self.routeset, one.arrays["pred_xy"][0, :H])
         lap("collision_and_outputs")
-        return StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
+        self.last = StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
                           bool(n_s < self.min_survivors), coll, probs, self.ratio.mean,
                           self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt.fallback))
+        return self.last
