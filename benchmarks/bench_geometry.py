@@ -11,7 +11,8 @@ import numpy as np
 from particlepred.geometry.footprint import overlaps
 from particlepred.geometry.route_posterior import route_posterior
 from particlepred.geometry.routeset import RouteSet
-from particlepred.resources import routeset_path
+from particlepred.io import read_tracks
+from particlepred.resources import data_dir, routeset_path
 
 
 def median_time(fn, repeat=30):
@@ -24,6 +25,8 @@ def median_time(fn, repeat=30):
 
 
 def main():
+    csv = data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv"
+    print(f"read_tracks, {csv.name} (17,907 rows): {1e3 * median_time(lambda: read_tracks(csv), 10):.1f} ms")
     rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
     path = rs.paths[rs.index("30011->30010")]
     rng = np.random.default_rng(0)

@@ -55,21 +55,21 @@ def cmd_refpaths(args):
     print(f"{rs.scenario}: {len(rs)} routes refined on {len(files)} recordings, tau = {rs.tau:.3f} m -> {args.out}")
 
 
-def _criteria(args):
+def _scenes_for(files, routes, n_future):
+    from particlepred.scenes.build import build_scenes
     from particlepred.scenes.selection import Criteria
 
-    return Criteria(n_future=int(round(args.future_s / 0.2)))
+    return build_scenes(files, routes, Criteria(n_future=n_future))
 
 
 def cmd_scenes(args):
     from particlepred.io import scenario_paths, select_files
-    from particlepred.scenes.build import build_scenes
     from particlepred.scenes.summary import summarize
 
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
-    scenes = build_scenes(files, rs, _criteria(args))
+    scenes = _scenes_for(files, rs, int(round(args.future_s / 0.2)))
     scenes.save(args.out)
     summary = summarize(scenes, rs)
     if args.json:
@@ -84,7 +84,6 @@ def cmd_scenes(args):
 def cmd_demo(args):
     from particlepred.io import load_map, scenario_paths, select_files
     from particlepred.resources import data_dir
-    from particlepred.scenes.build import build_scenes
     from particlepred.scenes.summary import summarize
     from particlepred.viz import plot_roundabout_scene, save_figure
 
@@ -92,7 +91,7 @@ def cmd_demo(args):
     rs = _load_routes(args)
     map_path, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
-    scenes = build_scenes(files, rs, _criteria(args))
+    scenes = _scenes_for(files, rs, int(round(args.future_s / 0.2)))
     s = summarize(scenes, rs)
     print(f"particlepred demo: {args.scenario}, {len(files)} embedded recording(s), {len(rs)} reference paths")
     for name, n in s["per_file"].items():
@@ -129,13 +128,6 @@ def cmd_demo(args):
         print(f"  rho posterior figure: {os.path.join(args.out_dir, 'rho.png')}")
 
 
-def _scenes_for(args, files, routes, n_future):
-    from particlepred.scenes.build import build_scenes
-    from particlepred.scenes.selection import Criteria
-
-    return build_scenes(files, routes, Criteria(n_future=n_future))
-
-
 def cmd_train(args):
     from particlepred.evaluation.evaluate import entrance_mask
     from particlepred.io import scenario_paths, select_files
@@ -155,7 +147,7 @@ def cmd_train(args):
     if not files:
         raise ParticlepredError("no training recordings left after the validation split")
     n_future = int(round(args.horizon / 0.2))
-    tr, va = _scenes_for(args, files, rs, n_future), _scenes_for(args, val, rs, n_future)
+    tr, va = _scenes_for(files, rs, n_future), _scenes_for(val, rs, n_future)
     if args.exclude_entrance is not None:
         tr = tr.take(~entrance_mask(tr, rs, args.exclude_entrance))
         va = va.take(~entrance_mask(va, rs, args.exclude_entrance))
@@ -195,7 +187,7 @@ def cmd_evaluate(args):
     _check_entrance(rs, args.entrance)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
-    scenes = _scenes_for(args, files, rs, pred.n_future)
+    scenes = _scenes_for(files, rs, pred.n_future)
     if args.entrance is not None:
         scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
     result, samples = evaluate(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
@@ -244,7 +236,7 @@ def cmd_fit_irl(args):
     train_f, held_f = files[:-n_held], files[-n_held:]
     if not train_f:
         raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
-    tr, he = _scenes_for(args, train_f, rs, 5), _scenes_for(args, held_f, rs, 5)
+    tr, he = _scenes_for(train_f, rs, 5), _scenes_for(held_f, rs, 5)
     model = fit_irl(tr, he, rs, stride=args.stride)
     model.meta.update(scenario=args.scenario, train_files=[os.path.basename(f)[:-4] for f in train_f],
                       heldout_files=[os.path.basename(f)[:-4] for f in held_f], command="particlepred " + " ".join(args.argv))
@@ -318,7 +310,7 @@ def cmd_stream(args):
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)[:1]
-    scenes = _scenes_for(args, files, rs, 5)
+    scenes = _scenes_for(files, rs, 5)
     if scenes.n_windows == 0:
         raise ParticlepredError(f"{files[0]}: no interacting pairs to stream")
     pair = None

@@ -1,13 +1,10 @@
 """Shared fixtures. Default tests use only the repository's own data/ and models/."""
 
-from pathlib import Path
-
 import pytest
 
 from particlepred.resources import data_dir, routeset_path
 
 FT = "DR_USA_Roundabout_FT"
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "interaction"
 
 
 @pytest.fixture(scope="session")

@@ -1,17 +1,17 @@
 """Tests of particlepred.io: track-file validation, resampling, maps and file selection."""
 
 import os
-import statistics
-import time
 
 import numpy as np
 import pytest
 
 from particlepred.errors import DataError, MapError
+from particlepred.resources import data_dir
 from particlepred.io import (Recording, Track, load_map, read_tracks, routing_graph,
                              scenario_paths, select_files)
 
-DATA = "/work/shared/data/interaction"
+# the embedded real subset (data/), so these tests never depend on a machine-specific path
+DATA = str(data_dir())
 SCENARIO = "DR_USA_Roundabout_FT"
 HEADER = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
 
@@ -224,33 +224,23 @@ def test_resample_keeps_a_global_even_grid(tmp_path):
 
 @pytest.fixture(scope="module")
 def real_csv():
-    path = os.path.join(DATA, "recorded_trackfiles", SCENARIO, "vehicle_tracks_000.csv")
-    if not os.path.isfile(path):
-        pytest.skip(f"{path} not available")
-    return path
+    return os.path.join(DATA, "recorded_trackfiles", SCENARIO, "vehicle_tracks_033.csv")
 
 
 @pytest.fixture(scope="module")
 def real_map_path():
-    path = os.path.join(DATA, "maps", f"{SCENARIO}.osm")
-    if not os.path.isfile(path):
-        pytest.skip(f"{path} not available")
-    return path
+    return os.path.join(DATA, "maps", f"{SCENARIO}.osm")
 
 
 def test_real_recording(real_csv):
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        rec = read_tracks(real_csv)
-        times.append(time.perf_counter() - t0)
-    assert statistics.median(times) < 1.0  # ~0.04 s when measured; loose for slow CI boxes
-    assert len(rec.tracks) > 100
-    assert sum(tr.n for tr in rec.tracks.values()) == 26216
+    # read speed is measured in benchmarks/bench_geometry.py, not asserted here
+    rec = read_tracks(real_csv)
+    assert len(rec.tracks) == 90
+    assert sum(tr.n for tr in rec.tracks.values()) == 17907
     tr = rec.tracks[1]
     assert tr.frame[0] == 1 and np.all(np.diff(tr.frame) == 1)
-    np.testing.assert_allclose(tr.xy[0], [1000.485, 1003.667])
-    assert (tr.length, tr.width) == (4.61, 1.81)
+    np.testing.assert_allclose(tr.xy[0], [1013.76, 1012.136])
+    assert (tr.length, tr.width) == (4.75, 1.82)
     half = rec.resample(2)
     assert all(np.all(t.frame % 2 == 0) for t in half.tracks.values())
 
@@ -388,7 +378,5 @@ def test_scenario_paths(tmp_path):
 
 
 def test_scenario_paths_real_dataset():
-    if not os.path.isdir(os.path.join(DATA, "maps")):
-        pytest.skip("dataset not available")
     m, t = scenario_paths(DATA, SCENARIO)
-    assert os.path.isfile(m) and len(select_files(t, "000-001")) == 2
+    assert os.path.isfile(m) and len(select_files(t, "033-034")) == 2

@@ -110,6 +110,7 @@ def test_filter_step_is_seeded_and_never_emits_nan(stream, ft_routes):
     assert last.pred_xy.shape == (200, 5, 2) and np.isfinite(last.pred_xy).all()
     assert last.ratio_updated and 0 < last.ess <= last.n_kept + last.n_opt
     assert last.weights.sum() == pytest.approx(1.0)
+    assert last.route_probs.shape == (len(ft_routes),) and last.route_probs.sum() == pytest.approx(1.0)
 
 
 def test_too_few_survivors_keeps_the_nearest_and_flags_it(stream, ft_routes):

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from particlepred.geometry.refpath import KAPPA_MAX, ReferencePath
-from particlepred.geometry.routeset import END_MARGIN_M, CONSISTENT_D_M, RouteSet
+from particlepred.geometry.routeset import END_MARGIN_M, CONSISTENT_D_M, RouteSet  # noqa: F401 (doctests)
 
 SCHEDULE = (7.5, 4.5, CONSISTENT_D_M, CONSISTENT_D_M)
 """``max_d`` of each refinement pass, metres."""

@@ -49,6 +49,8 @@ class Batch:
     target : (W, 2, F, 2) or None, ground-truth residual (s, d) on top of the prior
     routes : (W, 2) route index of (pred, ego) used for the frame
     s0 : (W, 2) arc length of the cross point on those routes
+    route_probs : (W, 2, R) or None, the route posteriors of (pred, ego) behind the frames
+        (``routes="posterior"`` only)
     """
 
     x: np.ndarray
@@ -58,6 +60,7 @@ class Batch:
     target: np.ndarray | None
     routes: np.ndarray
     s0: np.ndarray
+    route_probs: np.ndarray | None = None
 
 
 def _rot(xy, psi):
@@ -66,11 +69,13 @@ def _rot(xy, psi):
 
 
 def choose_frames(scenes, routeset, routes="truth"):
-    """(W, 2) routes of (pred, ego) and (W, 2) cross-point arc lengths, one frame per window."""
+    """(W, 2) routes of (pred, ego), (W, 2) cross-point arc lengths, one frame per window, and the
+    (W, 2, R) route posteriors they came from (None with ``routes="truth"``)."""
     a = scenes.arrays
     W, H = scenes.n_windows, scenes.n_hist
     rts = np.zeros((W, 2), np.int64)
     s0 = np.zeros((W, 2))
+    probs = None if routes == "truth" else np.zeros((W, 2, len(routeset)))
     cache = {}
 
     def frame(re, rp):
@@ -85,6 +90,7 @@ def choose_frames(scenes, routeset, routes="truth"):
         else:
             pp, _ = route_posterior(routeset, a["pred_xy"][w, :H])
             pe, _ = route_posterior(routeset, a["ego_xy"][w, :H])
+            probs[w] = pp, pe
             joint = np.outer(pp, pe)
             fr, rp, re = None, int(np.argmax(pp)), int(np.argmax(pe))
             for k in np.argsort(joint.ravel())[::-1][:12]:
@@ -101,7 +107,7 @@ def choose_frames(scenes, routeset, routes="truth"):
         else:  # paths that never meet: the origin at each vehicle's current position
             for j, (role, r) in enumerate(zip(ROLES, (rp, re))):
                 s0[w, j] = routeset.paths[r].to_frenet(a[f"{role}_xy"][w, H - 1 : H])[0][0]
-    return rts, s0
+    return rts, s0, probs
 
 
 def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None):
@@ -121,7 +127,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     H = scenes.n_hist
     F = n_future or (a["ego_xy"].shape[1] - H)
     W = scenes.n_windows
-    rts, s0 = choose_frames(scenes, routeset, routes)
+    rts, s0, probs = choose_frames(scenes, routeset, routes)
     feats, prior_sd = [], np.zeros((W, 2, F, 2))
     target = np.zeros((W, 2, F, 2)) if a["ego_xy"].shape[1] >= H + F else None
     for j, role in enumerate(ROLES):
@@ -153,7 +159,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     relv = _rot(a["pred_v"][:, H - 1] - a["ego_v"][:, H - 1], e_psi)
     feats += [rel, relv]
     surr, mask = surround_features(scenes)
-    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0)
+    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0, probs)
 
 
 def surround_features(scenes):

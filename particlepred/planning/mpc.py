@@ -116,7 +116,7 @@ class MPC:
     def optimum(self, p, u0=None):
         """Solve one problem; never raises on a bad problem (returns the flagged fallback)."""
         t0 = time.perf_counter()
-        P, F, dt = self.P, self.F, self.dt
+        P, F = self.P, self.F
         try:
             if not (np.isfinite([p.s0, p.v0, p.d0, p.a0]).all() and np.isfinite(p.ego_xy).all()):
                 raise ValueError("non-finite state")

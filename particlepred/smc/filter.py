@@ -164,9 +164,7 @@ class PredictionFilter:
         coll = float(overlaps(res, hp, L, W, plan[None], he[None], Le, We).mean())
         self._previous = (opt.xy[0], pred_xy[keep][:, 0])
         sd = np.stack(path.to_frenet(res), -1) - np.array([batch.s0[0, 0], 0.0])
-        from particlepred.geometry.route_posterior import route_posterior
-
-        probs, _ = route_posterior(self.routeset, one.arrays["pred_xy"][0, :H])
+        probs = batch.route_probs[0, 0]  # the pred's posterior behind this step's frame
         lap("collision_and_outputs")
         self.last = StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
                           bool(n_s < self.min_survivors), coll, probs, self.ratio.mean,
