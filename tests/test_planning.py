@@ -83,9 +83,11 @@ def test_laplace_objective_matches_its_formula(probs, cost_model):
     assert float(laplace_loglik(theta, g, h, cost_model.scales)) == pytest.approx(np.mean(vals), rel=1e-9)
 
 
-def test_mpc_problem_is_dpp_and_agrees_with_scipy(probs, cost_model):
-    mpc = MPC(cost_model)
-    assert mpc.problem.is_dpp()
+@pytest.mark.parametrize("backend", ["osqp", "cvxpy"])
+def test_mpc_agrees_with_scipy(probs, cost_model, backend):
+    mpc = MPC(cost_model, backend=backend)
+    if backend == "cvxpy":
+        assert mpc.sub.problem.is_dpp()
     P, _ = probs
     for p in P[:6]:
         r = mpc.optimum(p)
@@ -93,6 +95,28 @@ def test_mpc_problem_is_dpp_and_agrees_with_scipy(probs, cost_model):
         assert not r.fallback
         assert r.cost == pytest.approx(c_ref, rel=5e-3, abs=1e-4)
         assert (r.u[:, 0] >= -4.0 - 1e-6).all() and (r.v >= -1e-6).all()
+
+
+def test_osqp_and_cvxpy_backends_reach_the_same_optimum(probs, cost_model):
+    fast, ref = MPC(cost_model), MPC(cost_model, backend="cvxpy")
+    P, _ = probs
+    for p in P[:10]:
+        a, b = fast.optimum(p), ref.optimum(p)
+        assert not a.fallback and not b.fallback
+        assert a.cost == pytest.approx(b.cost, rel=1e-3, abs=1e-4)
+        assert np.abs(a.xy - b.xy).max() < 0.05
+
+
+def test_warm_start_from_an_infeasible_guess_still_returns_a_feasible_optimum(probs, cost_model):
+    mpc = MPC(cost_model)
+    p = probs[0][0]
+    r = mpc.optimum(p, u0=np.full((mpc.F, 2), 3.0))  # a > A_MAX, |w| > W_MAX
+    assert (r.u[:, 0] <= 2.5 + 1e-6).all() and (np.abs(r.u[:, 1]) <= 1 + 1e-6).all()
+
+
+def test_unknown_backend_is_refused(cost_model):
+    with pytest.raises(ValueError, match="backend"):
+        MPC(cost_model, backend="gurobi")
 
 
 def test_optimum_is_cheaper_than_the_recorded_future(probs, cost_model):

@@ -2,9 +2,10 @@
 
 The convex part of C (acceleration, jerk, speed gap, lateral deviation: sums of squares of
 affine functions of the controls) and the bounds (braking up to 4 m/s², an acceleration
-limit, |lateral speed| <= 1 m/s, v >= 0) form a cvxpy problem built once, in DPP form:
-square-rooted weights and the state-dependent offsets are Parameters, never a product of two
-Parameters, so each re-solve only updates numbers. The non-convex interaction term is handled
+limit, |lateral speed| <= 1 m/s, v >= 0) form a QP whose matrices are fixed per cost: by
+default it is set up once on OSQP's own API and each solve only updates the linear term and
+the bounds; the same QP is also kept as a cvxpy problem in DPP form (square-rooted weights and
+state-dependent offsets as Parameters), the readable reference. The non-convex interaction term is handled
 by sequential convex programming: linearise it at the current iterate, add a proximal term and
 a trust region, solve, keep the step if the true cost fell, otherwise shrink the region.
 
@@ -22,7 +23,9 @@ import cvxpy as cp
 import numpy as np
 import torch
 
-from particlepred.planning.features import FEATURES, _path_point, cost, rollout
+from particlepred.planning.fastcost import control_cost, interaction_grad, path_point
+from particlepred.planning.fastcost import rollout as fast_rollout
+from particlepred.planning.features import FEATURES, cost
 
 A_MIN, A_MAX, W_MAX = -4.0, 2.5, 1.0
 
@@ -43,40 +46,65 @@ class MPCResult:
     seconds: float
 
 
-class MPC:
-    """Sequential convex MPC under a fitted :class:`~particlepred.planning.irl.CostModel`.
+class _OSQPSubproblem:
+    """The SCP subproblem on OSQP's own API: P and A are fixed per MPC object, only q and the
+    bounds change, so each solve is an in-place update (tens of µs, against ~1.5 ms for the
+    same problem through cvxpy)."""
 
-    Parameters
-    ----------
-    cost_model : CostModel
-    n_steps : int
-        Horizon in 0.2 s steps.
-    max_iter : int
-        SCP iterations.
-    solver : str
-        cvxpy solver for the convex subproblems.
-    """
+    def __init__(self, F, dt, w, rho):
+        import osqp
+        from scipy import sparse
 
-    def __init__(self, cost_model, n_steps=5, dt=0.2, max_iter=8, solver="OSQP"):
-        self.cm, self.F, self.dt, self.max_iter, self.solver = cost_model, n_steps, dt, max_iter, solver
-        F = n_steps
-        w = dict(zip(FEATURES, cost_model.theta / cost_model.scales))
-        self.w = w
         L = np.tril(np.ones((F, F)))
         D = np.eye(F) - np.eye(F, k=-1)
+        I = np.eye(F)
+        self.F, self.dt, self.rho, self.L, self.D = F, dt, rho, L, D
+        self.sv, self.sa, self.sd, self.sj = (np.sqrt(w[k]) for k in ("speed_gap", "acceleration", "lateral", "jerk"))
+        Pa = 2 * (self.sa**2 * I + self.sj**2 * D.T @ D + self.sv**2 * dt**2 * L.T @ L + rho * I)
+        Pw = 2 * (self.sd**2 * dt**2 * L.T @ L + rho * I)
+        P = sparse.block_diag([Pa, Pw], format="csc")
+        A = sparse.vstack([sparse.eye(2 * F), sparse.csc_matrix(np.hstack([dt * L, np.zeros((F, F))]))], format="csc")
+        self.solver = osqp.OSQP()
+        self.solver.setup(sparse.triu(P, format="csc"), np.zeros(2 * F), A, -np.ones(3 * F), np.ones(3 * F),
+                          verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=False, warm_starting=True,
+                          max_iter=20000)
+
+    def solve(self, p, v_limit, g, u_k, delta):
+        F, dt, rho, L, D = self.F, self.dt, self.rho, self.L, self.D
+        j_off = np.zeros(F)
+        j_off[0] = self.sj * p.a0
+        qa = 2 * (-self.sj * D.T @ j_off + self.sv**2 * dt * L.T @ np.full(F, p.v0 - v_limit) - rho * u_k[:, 0]) + g[:, 0]
+        qw = 2 * (self.sd**2 * dt * L.T @ np.full(F, p.d0) - rho * u_k[:, 1]) + g[:, 1]
+        lo = np.concatenate([np.maximum(A_MIN, u_k[:, 0] - delta), np.maximum(-W_MAX, u_k[:, 1] - delta), np.full(F, -p.v0)])
+        hi = np.concatenate([np.minimum(A_MAX, u_k[:, 0] + delta), np.minimum(W_MAX, u_k[:, 1] + delta), np.full(F, np.inf)])
+        if (lo > hi).any():
+            return None, "infeasible trust region"
+        self.solver.update(q=np.concatenate([qa, qw]), l=lo, u=hi)
+        res = self.solver.solve(raise_error=False)
+        status = res.info.status
+        if res.x is None or not status.startswith("solved") or not np.isfinite(res.x).all():
+            return None, status
+        return np.stack([res.x[:F], res.x[F:]], -1), "optimal"
+
+
+class _CvxpySubproblem:
+    """The same subproblem as a cvxpy problem in DPP form (the readable reference)."""
+
+    def __init__(self, F, dt, w, rho, solver):
+        L = np.tril(np.ones((F, F)))
+        D = np.eye(F) - np.eye(F, k=-1)
+        self.F, self.solver_name = F, solver
         self.a, self.lat = cp.Variable(F), cp.Variable(F)
         P = {k: cp.Parameter(F) for k in ("v_off", "d_off", "j_off", "g_a", "g_w", "a_k", "w_k")}
         P["v0"] = cp.Parameter()
         P["delta"] = cp.Parameter(nonneg=True)
         self.P = P
-        sv, sa, sd, sj = (np.sqrt(w[k]) for k in ("speed_gap", "acceleration", "lateral", "jerk"))
-        # The weights are fixed per MPC object (they are the fitted cost), the states are Parameters.
-        rho = 1e-3 + 0.05 * max(w["acceleration"], 1e-3)
+        self.sv, sa, self.sd, self.sj = (np.sqrt(w[k]) for k in ("speed_gap", "acceleration", "lateral", "jerk"))
         obj = (
             cp.sum_squares(sa * self.a)
-            + cp.sum_squares(sj * (D @ self.a) - P["j_off"])
-            + cp.sum_squares(sv * dt * (L @ self.a) + P["v_off"])
-            + cp.sum_squares(sd * dt * (L @ self.lat) + P["d_off"])
+            + cp.sum_squares(self.sj * (D @ self.a) - P["j_off"])
+            + cp.sum_squares(self.sv * dt * (L @ self.a) + P["v_off"])
+            + cp.sum_squares(self.sd * dt * (L @ self.lat) + P["d_off"])
             + P["g_a"] @ self.a
             + P["g_w"] @ self.lat
             + rho * (cp.sum_squares(self.a - P["a_k"]) + cp.sum_squares(self.lat - P["w_k"]))
@@ -87,18 +115,77 @@ class MPC:
             cp.abs(self.a - P["a_k"]) <= P["delta"], cp.abs(self.lat - P["w_k"]) <= P["delta"],
         ]
         self.problem = cp.Problem(cp.Minimize(obj), cons)
-        self.sj = sj
+
+    def solve(self, p, v_limit, g, u_k, delta):
+        P, F = self.P, self.F
+        P["v0"].value = float(p.v0)
+        P["v_off"].value = np.full(F, self.sv * (p.v0 - v_limit))
+        P["d_off"].value = np.full(F, self.sd * p.d0)
+        j = np.zeros(F)
+        j[0] = self.sj * p.a0
+        P["j_off"].value = j
+        P["g_a"].value, P["g_w"].value = g[:, 0], g[:, 1]
+        P["a_k"].value, P["w_k"].value = u_k[:, 0], u_k[:, 1]
+        P["delta"].value = delta
+        self.problem.solve(solver=self.solver_name, warm_start=True)
+        if self.problem.status not in ("optimal", "optimal_inaccurate") or self.a.value is None:
+            return None, self.problem.status
+        return np.stack([self.a.value, self.lat.value], -1), "optimal"
+
+
+class MPC:
+    """Sequential convex MPC under a fitted :class:`~particlepred.planning.irl.CostModel`.
+
+    Parameters
+    ----------
+    cost_model : CostModel
+    n_steps : int
+        Horizon in 0.2 s steps.
+    max_iter : int
+        SCP iterations.
+    backend : {"osqp", "cvxpy"}
+        ``"osqp"`` (default) solves the convex subproblems on OSQP's own API with the merit
+        function and linearisation in numpy (:mod:`~particlepred.planning.fastcost`);
+        ``"cvxpy"`` is the same SCP written as a DPP cvxpy problem with the torch cost, kept
+        as the readable reference (``tests/test_planning.py`` checks they agree).
+    solver : str
+        cvxpy solver for the ``"cvxpy"`` backend.
+    """
+
+    def __init__(self, cost_model, n_steps=5, dt=0.2, max_iter=8, backend="osqp", solver="OSQP"):
+        if backend not in ("osqp", "cvxpy"):
+            raise ValueError(f"MPC backend must be 'osqp' or 'cvxpy', got {backend!r}")
+        self.cm, self.F, self.dt, self.max_iter, self.backend = cost_model, n_steps, dt, max_iter, backend
+        w = dict(zip(FEATURES, cost_model.theta / cost_model.scales))
+        self.w = w
+        self.weights = np.asarray(cost_model.theta / cost_model.scales, dtype=np.float64)
+        # proximal weight: keeps each subproblem strictly convex and the step local
+        rho = 1e-3 + 0.05 * max(w["acceleration"], 1e-3)
+        self.sub = _OSQPSubproblem(n_steps, dt, w, rho) if backend == "osqp" else _CvxpySubproblem(n_steps, dt, w, rho, solver)
 
     def true_cost(self, u, p):
         """C(u) under the fitted cost (the SCP's merit function)."""
+        if self.backend == "osqp":
+            return float(control_cost(np.asarray(u, dtype=np.float64), p, self.weights, self.cm.v_limit))
         return float(cost(torch.as_tensor(u, dtype=torch.float64), p, self.cm.theta, self.cm.scales, self.cm.v_limit))
 
     def _interaction_grad(self, u, p):
+        if self.backend == "osqp":
+            return interaction_grad(np.asarray(u, dtype=np.float64), p, self.weights[0])
         t = torch.as_tensor(u, dtype=torch.float64).clone().requires_grad_(True)
         th = np.zeros(len(FEATURES))
         th[0] = self.cm.theta[0]
         cost(t, p, th, self.cm.scales, self.cm.v_limit).backward()
         return t.grad.numpy()
+
+    def feasible(self, u, p, tol=1e-9):
+        """Whether controls (F, 2) satisfy the bounds and keep v >= 0 from ``p``'s state."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.F, 2) or not np.isfinite(u).all():
+            return False
+        v = p.v0 + self.dt * np.cumsum(u[:, 0])
+        return bool((u[:, 0] >= A_MIN - tol).all() and (u[:, 0] <= A_MAX + tol).all()
+                    and (np.abs(u[:, 1]) <= W_MAX + tol).all() and (v >= -tol).all())
 
     def fallback(self, p):
         """Constant speed max(v0, 0) along the path, lateral offset held (bounds not enforced)."""
@@ -108,39 +195,32 @@ class MPC:
         return np.stack([a, np.zeros(self.F)], -1)
 
     def _result(self, u, p, fallback, status, it, t0):
-        ut = torch.as_tensor(u, dtype=torch.float64)
-        v, s, d = (x.numpy() for x in rollout(ut, p))
-        xy = _path_point(p, torch.as_tensor(s), torch.as_tensor(d)).numpy()
+        u = np.asarray(u, dtype=np.float64)
+        v, s, d = fast_rollout(u, p)
+        xy = path_point(p, s, d)[0]
         return MPCResult(u, s, d, v, xy, self.true_cost(u, p), fallback, status, it, time.perf_counter() - t0)
 
     def optimum(self, p, u0=None):
-        """Solve one problem; never raises on a bad problem (returns the flagged fallback)."""
+        """Solve one problem; never raises on a bad problem (returns the flagged fallback).
+
+        ``u0`` (F, 2) warm-starts the SCP, e.g. the previous step's optimum shifted by one step.
+        """
         t0 = time.perf_counter()
-        P, F = self.P, self.F
         try:
             if not (np.isfinite([p.s0, p.v0, p.d0, p.a0]).all() and np.isfinite(p.ego_xy).all()):
                 raise ValueError("non-finite state")
-            P["v0"].value = float(p.v0)
-            P["v_off"].value = np.full(F, np.sqrt(self.w["speed_gap"]) * (p.v0 - self.cm.v_limit))
-            P["d_off"].value = np.full(F, np.sqrt(self.w["lateral"]) * p.d0)
-            j = np.zeros(F)
-            j[0] = self.sj * p.a0
-            P["j_off"].value = j
-            u = np.zeros((F, 2)) if u0 is None else np.asarray(u0, dtype=np.float64)
+            if u0 is not None and not self.feasible(u0, p):
+                u0 = None  # an infeasible guess could be returned as "best": start from zero
+            u = np.zeros((self.F, 2)) if u0 is None else np.asarray(u0, dtype=np.float64)
             best, best_c = u, self.true_cost(u, p)
             delta, status, it = 2.0, "optimal", 0
             for it in range(1, self.max_iter + 1):
-                g = self._interaction_grad(best, p)
-                P["g_a"].value, P["g_w"].value = g[:, 0], g[:, 1]
-                P["a_k"].value, P["w_k"].value = best[:, 0], best[:, 1]
-                P["delta"].value = delta
-                self.problem.solve(solver=self.solver, warm_start=True)
-                if self.problem.status not in ("optimal", "optimal_inaccurate") or self.a.value is None:
+                cand, st = self.sub.solve(p, self.cm.v_limit, self._interaction_grad(best, p), best, delta)
+                if cand is None:
                     if it == 1 and u0 is None:
-                        raise RuntimeError(f"solver status {self.problem.status}")
-                    status = self.problem.status
+                        raise RuntimeError(f"solver status {st}")
+                    status = st
                     break
-                cand = np.stack([self.a.value, self.lat.value], -1)
                 if np.max(np.abs(cand - best)) < 1e-5:
                     break  # converged: the subproblem's optimum is the current iterate
                 c = self.true_cost(cand, p)

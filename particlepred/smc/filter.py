@@ -30,7 +30,7 @@ import torch
 from particlepred.evaluation.metrics import path_heading
 from particlepred.geometry.footprint import overlaps
 from particlepred.planning.demos import problems
-from particlepred.planning.features import controls_from_states, cost
+from particlepred.planning.fastcost import state_cost
 from particlepred.planning.mpc import MPC
 from particlepred.smc.ratio import RatioPosterior
 from particlepred.smc.resampling import ess, normalized, systematic
@@ -75,7 +75,11 @@ class PredictionFilter:
     """
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
-                 seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=0.3, temperature=1.0):
+                 seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=0.3, temperature=1.0,
+                 weighting="tempered"):
+        if weighting not in ("tempered", "paper"):
+            raise ValueError(f"weighting must be 'tempered' or 'paper', got {weighting!r}")
+        self.weighting = weighting
         self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
         self.n, self.keep_tol_m, self.min_survivors = n_particles, keep_tol_m, min_survivors
         self.obs_sigma_m, self.temperature = obs_sigma_m, temperature
@@ -85,6 +89,7 @@ class PredictionFilter:
         self.torch_generator = torch.Generator().manual_seed(seed)
         self.mpc = MPC(cost_model, n_steps=predictor.n_future)
         self._previous = None  # (optimum first step (2,), survivors' first steps (K, 2))
+        self._last_u = None  # the last optimum's controls, to warm-start the next SCP
         self.timings = {}  # seconds per stage of the last step, for benchmarks/bench_filter.py
         self.last = None  # the last StepResult
 
@@ -101,6 +106,27 @@ class PredictionFilter:
     def predict(self):
         """The last prediction: resampled pred trajectories (N, F, 2), or None before the first."""
         return None if self.last is None else self.last.pred_xy
+
+    def _warm_start(self):
+        """The previous optimum shifted by one step, its last control repeated (the MPC drops
+        it for zero controls when it is infeasible from the new state)."""
+        u = self._last_u
+        return None if u is None else np.concatenate([u[1:], u[-1:]], 0)
+
+    def _log_weights(self, c_kept, c_opt, n_opt):
+        """Log-weights of the N_s kept samples then the N_opt optimum copies.
+
+        ``"paper"``: -C / T for every particle. ``"tempered"`` (default): -ρ C / T, with ρ the
+        current rational share r / (1 + r). At r = 0 the filter then returns the CVAE's
+        conditional unchanged (the paper's pure-learning point of Fig. 6); as ρ -> 1 it tends
+        to the paper's exp(-C). See the module docstring for why.
+        """
+        beta = 1.0 / self.temperature
+        if self.weighting == "tempered":
+            r = float(self.ratio.r)
+            beta *= r / (1.0 + r) if np.isfinite(r) else 1.0
+        c = np.concatenate([c_kept, np.full(n_opt, c_opt)])
+        return np.where(np.isfinite(c), -beta * c, -np.inf)
 
     def _kernel(self, obs, centres):
         d2 = np.sum((centres - obs) ** 2, axis=-1)
@@ -141,29 +167,37 @@ class PredictionFilter:
         lap("plan_conditioning")
         route = int(batch.routes[0, 0])
         (p,), _ = problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route])
-        opt = self.mpc.optimum(p)
+        opt = self.mpc.optimum(p, self._warm_start())
         lap("mpc")
         n_opt = int(round(self.ratio.r * len(keep)))
-        cand = np.concatenate([pred_xy[keep], np.repeat(opt.xy[None], n_opt, 0)], 0)
-        path = self.routeset.paths[route]
-        s, d = path.to_frenet(cand)
-        u = controls_from_states(p.s0, p.v0, p.d0, s, d)
-        c = cost(torch.as_tensor(u), p, self.cost_model.theta, self.cost_model.scales, self.cost_model.v_limit).numpy()
-        logw = np.where(np.isfinite(c), -c / self.temperature, -np.inf)
+        # The CVAE decodes in the pred's Frenet frame on this same route: weigh in that frame
+        # directly (no Cartesian -> Frenet projection of N trajectories).
+        s_k = out["sd"][0, keep, 0, :, 0] + batch.s0[0, 0]
+        d_k = out["sd"][0, keep, 0, :, 1]
+        c_k = state_cost(s_k, d_k, p, self.mpc.weights, self.cost_model.v_limit)
+        c_opt = float(state_cost(opt.s, opt.d, p, self.mpc.weights, self.cost_model.v_limit))
+        logw = self._log_weights(c_k, c_opt, n_opt)
         lap("weights")
         idx = self.resampler(logw, self.rng, self.n)
-        res = cand[idx]
         lap("resample")
+        # unique candidates: the N_s kept samples and (when N_opt > 0) one optimum, which
+        # stands for its N_opt copies; the resampled set is an index into them
+        cand_xy = np.concatenate([pred_xy[keep], opt.xy[None]], 0)
+        cand_sd = np.concatenate([np.stack([s_k, d_k], -1), np.stack([opt.s, opt.d], -1)[None]], 0)
+        cand_sd[..., 0] -= batch.s0[0, 0]
+        uniq = np.minimum(idx, len(keep))
         now = one.arrays["pred_xy"][0, H - 1]
-        full = np.concatenate([np.broadcast_to(now, (self.n, 1, 2)), res], 1)
+        full = np.concatenate([np.broadcast_to(now, (len(cand_xy), 1, 2)), cand_xy], 1)
         efull = np.concatenate([one.arrays["ego_xy"][0, H - 1][None], plan], 0)
-        hp = path_heading(full, np.full(self.n, one.arrays["pred_psi"][0, H - 1]))
+        hp = path_heading(full, np.full(len(cand_xy), one.arrays["pred_psi"][0, H - 1]))
         he = path_heading(efull, one.arrays["ego_psi"][0, H - 1])
         L, W = one.arrays["pred_dims"][0]
         Le, We = one.arrays["ego_dims"][0]
-        coll = float(overlaps(res, hp, L, W, plan[None], he[None], Le, We).mean())
+        hits = overlaps(cand_xy, hp, L, W, plan[None], he[None], Le, We)
+        coll = float(hits[uniq].mean())
+        res, sd = cand_xy[uniq], cand_sd[uniq]
         self._previous = (opt.xy[0], pred_xy[keep][:, 0])
-        sd = np.stack(path.to_frenet(res), -1) - np.array([batch.s0[0, 0], 0.0])
+        self._last_u = opt.u if not opt.fallback else None
         probs = batch.route_probs[0, 0]  # the pred's posterior behind this step's frame
         lap("collision_and_outputs")
         self.last = StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
