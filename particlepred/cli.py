@@ -403,6 +403,10 @@ def build_parser():
     p.add_argument("--figure", help="PNG of the rho posterior along the stream")
     p.set_defaults(func=cmd_stream)
 
+    from particlepred.experiments.commands import add_parsers
+
+    add_parsers(sub, _data_args, _int_at_least)
+
     p = sub.add_parser("demo", help="run on the embedded recordings and write figures")
     _data_args(p, required=False)
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")

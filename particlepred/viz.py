@@ -171,3 +171,35 @@ def plot_rho_history(steps, rho_grid=None, posteriors=None, title=""):
     ax.legend(fontsize=8, loc="upper right")
     ax.set_title(title or "posterior of ρ, r = ρ / (1 − ρ)")
     return fig
+
+
+def plot_ratio_sweep(result, title=""):
+    """Collision rate of the resampled set against r (paper Fig. 6), with the pure-learning rate."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot(result["r"], result["collision_rate"], "-o", ms=3, label="prediction filter (fixed r)")
+    if result.get("collision_rate_learned") is not None:
+        ax.axhline(result["collision_rate_learned"], color="tab:red", ls="--", lw=1, label="pure learning (CVAE)")
+    ax.set_xlabel("r = N_opt / N_s")
+    ax.set_ylabel("collision rate")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8)
+    ax.set_title(title or f"ratio sweep over {result['n_scenes']} scenes")
+    return fig
+
+
+def plot_corner_cases(result, title=""):
+    """Pure-CVAE and filter collision rates for each constant ego speed."""
+    plt = _plt()
+    cases = result["cases"]
+    x = np.arange(len(cases))
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.bar(x - 0.2, [c["collision_rate_cvae"] for c in cases], 0.4, label="pure CVAE", color="tab:red")
+    ax.bar(x + 0.2, [c["collision_rate_filter"] for c in cases], 0.4, label=f"filter, r = {result['r'][0]:g}", color="tab:blue")
+    ax.set_xticks(x, [f"{c['ego_speed']:g} m/s" + ("" if c["feasible"] else "\n(unavoidable)") for c in cases])
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("collision rate against the ego plan")
+    ax.legend(fontsize=8)
+    sc = result["scene"]
+    ax.set_title(title or f"corner cases: {sc['file']}, ego {sc['ego_id']}, pred {sc['pred_id']}")
+    return fig

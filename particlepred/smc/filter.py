@@ -49,6 +49,7 @@ class StepResult:
     n_opt: int
     widened: bool
     collision_rate: float
+    collision_rate_learned: float  # the kept CVAE samples, unweighted: the pure-learning rate
     route_probs: np.ndarray
     rho_mean: float
     rho_ci90: tuple
@@ -201,6 +202,7 @@ class PredictionFilter:
         probs = batch.route_probs[0, 0]  # the pred's posterior behind this step's frame
         lap("collision_and_outputs")
         self.last = StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
-                          bool(n_s < self.min_survivors), coll, probs, self.ratio.mean,
+                          bool(n_s < self.min_survivors), coll,
+                               float(hits[: len(keep)].mean()), probs, self.ratio.mean,
                           self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt.fallback))
         return self.last

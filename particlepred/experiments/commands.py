@@ -1,0 +1,101 @@
+"""The ``ratio-sweep`` and ``corner-cases`` subcommands of the ``particlepred`` console command."""
+
+from __future__ import annotations
+
+import os
+
+from particlepred.errors import ParticlepredError
+from particlepred.resources import data_dir, models_dir
+
+
+def _inputs(args):
+    """Route set, scene windows, predictor and cost from the common arguments."""
+    from particlepred.cli import _load_routes, _scenes_for
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.irl import CostModel
+
+    pred = CVAEPredictor.load(args.model)
+    if pred.n_future != 5:
+        raise ParticlepredError(f"{args.model}: the filter runs on the 1 s horizon its IRL cost was fitted for")
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir or str(data_dir()), args.scenario)
+    scenes = _scenes_for(select_files(track_dir, args.files), rs, pred.n_future)
+    return rs, scenes, pred, CostModel.load(args.irl)
+
+
+def cmd_ratio_sweep(args):
+    from particlepred.cli import write_json
+    from particlepred.experiments.run import ratio_sweep
+    from particlepred.viz import plot_ratio_sweep, save_figure
+
+    rs, scenes, pred, cost = _inputs(args)
+    out = ratio_sweep(scenes, rs, pred, cost, ego=args.ego, n_particles=args.n_particles, seed=args.seed,
+                      max_windows=args.max_windows, weighting=args.weighting)
+    if out["n_scenes"] == 0:
+        raise ParticlepredError("no window qualifies for the sweep in these recordings (see corner_candidates)")
+    out.update(scenario=args.scenario, files=sorted(scenes.meta["files"]), weighting=args.weighting)
+    print(f"ratio sweep over {out['n_scenes']} scenes ({out['n_windows']} windows, ego {args.ego}); "
+          f"pure learning {out['collision_rate_learned']:.3f}")
+    for r, c in zip(out["r"], out["collision_rate"]):
+        print(f"  r = {r:3.1f}  collision rate {c:.4f}")
+    if args.json:
+        write_json(out, args.json)
+    if args.figure:
+        save_figure(plot_ratio_sweep(out), args.figure)
+
+
+def cmd_corner_cases(args):
+    from particlepred.cli import write_json
+    from particlepred.experiments.run import corner_cases
+    from particlepred.viz import plot_corner_cases, save_figure
+
+    rs, scenes, pred, cost = _inputs(args)
+    try:
+        out = corner_cases(scenes, rs, pred, cost, rank=args.rank, n_particles=args.n_particles, seed=args.seed,
+                           all_candidates=not args.one_scene, weighting=args.weighting)
+    except ValueError as exc:
+        raise ParticlepredError(str(exc)) from None
+    out.update(scenario=args.scenario, weighting=args.weighting)
+    sc = out["scene"]
+    print(f"corner cases on {sc['file']} ego {sc['ego_id']} pred {sc['pred_id']} (t0 frame {sc['t0']}, "
+          f"candidate {sc['rank']} of {sc['n_candidates']}), filter at r = {out['r'][0]:g}:")
+    for c in out["cases"]:
+        print(f"  ego {c['ego_speed']:g} m/s  feasible {c['feasible']!s:5}  N_s {c['n_s']:4d}  "
+              f"CVAE {c['collision_rate_cvae']:.3f}  filter {c['collision_rate_filter']:.3f}")
+    if "all_candidates" in out:
+        s = out["all_candidates"]
+        print(f"  over all {s['n_scenes']} candidate scenes ({s['n_cases']} cases): CVAE collides in "
+              f"{s['n_cases_cvae_collides']}, filter above CVAE in {s['n_cases_filter_above_cvae']}, "
+              f"largest feasible-case filter rate by r {s['max_filter_rate_feasible_by_r']}")
+    if args.json:
+        write_json(out, args.json)
+    if args.figure:
+        save_figure(plot_corner_cases(out), args.figure)
+
+
+def add_parsers(sub, data_args, int_at_least):
+    """Register both subcommands on the ``particlepred`` parser."""
+    for name, func, help_ in (
+        ("ratio-sweep", cmd_ratio_sweep, "collision rate of the filter against a fixed r (paper Fig. 6)"),
+        ("corner-cases", cmd_corner_cases, "the four constant-speed ego corner cases (paper Sec. IV-B-3)"),
+    ):
+        p = sub.add_parser(name, help=help_)
+        data_args(p, required=False)
+        p.add_argument("--model", default=os.fspath(models_dir() / "cvae-ft-1s"), help="1 s CVAE model folder")
+        p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"), help="IRL cost file")
+        p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+        p.add_argument("--n-particles", type=int_at_least(10), default=1000)
+        p.add_argument("--seed", type=int_at_least(0), default=0)
+        p.add_argument("--weighting", choices=["tempered", "paper"], default="tempered",
+                       help="particle weights exp(-rho C) (default) or the paper's exp(-C)")
+        p.add_argument("--json", help="write the results here")
+        p.add_argument("--figure", help="PNG of the results")
+        if name == "ratio-sweep":
+            p.add_argument("--ego", choices=["constant-speed", "recorded"], default="constant-speed",
+                           help="the corner-case ego at 4/6/7/8 m/s (default) or the recorded ego")
+            p.add_argument("--max-windows", type=int_at_least(1), help="only the first (hardest) windows")
+        else:
+            p.add_argument("--rank", type=int_at_least(0), default=0, help="which candidate scene (0: hardest)")
+            p.add_argument("--one-scene", action="store_true", help="skip the summary over every candidate scene")
+        p.set_defaults(func=func)

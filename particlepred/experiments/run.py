@@ -1,0 +1,128 @@
+"""The ratio sweep (paper Fig. 6) and the corner cases (Sec. IV-B-3) over scene windows.
+
+Both run the full :class:`~particlepred.smc.filter.PredictionFilter` at a fixed r, one step
+per scene, with the same seed at every r, so every r sees the same CVAE samples and the same
+MPC optimum and differs only in N_opt and the weights (common random numbers: the curve's
+steps are the effect of r, not of sampling noise).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from particlepred.experiments.corner import SPEEDS, constant_speed_ego, corner_candidates, feasibility
+from particlepred.smc.filter import PredictionFilter
+from particlepred.smc.ratio import FixedRatio
+
+R_GRID = tuple(np.round(np.arange(0.0, 2.0001, 0.1), 10))
+
+
+def _step(predictor, cost_model, routeset, scenes, w, plan, r, n, seed, **kw):
+    f = PredictionFilter(predictor, cost_model, routeset, n_particles=n, ratio=FixedRatio(r), seed=seed, **kw)
+    return f.step(scenes, w, plan)
+
+
+def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="constant-speed", speeds=SPEEDS,
+                n_particles=1000, seed=0, max_windows=None, **filter_kw):
+    """Collision rate of the resampled set against fixed r, averaged over scenes.
+
+    Parameters
+    ----------
+    ego : {"constant-speed", "recorded"}
+        ``"constant-speed"``: every window of :func:`~particlepred.experiments.corner.
+        corner_candidates` at every speed of ``speeds`` (the corner-case construction, which
+        makes the pair interact within the horizon); ``"recorded"``: the same windows with
+        the ego's recorded history and future as the plan.
+    max_windows : int, optional
+        Use only the first (hardest) windows.
+
+    Returns
+    -------
+    dict
+        ``r``, ``collision_rate`` (mean over scenes, per r), ``n_scenes``, and
+        ``collision_rate_learned``: the kept CVAE samples' own rate (the pure-learning rate,
+        one number: it does not depend on r).
+    """
+    if ego not in ("constant-speed", "recorded"):
+        raise ValueError(f"ego must be 'constant-speed' or 'recorded', got {ego!r}")
+    cands = corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)[:max_windows]
+    rates, learned, where = [], [], []
+    for c in cands:
+        for v in speeds if ego == "constant-speed" else (None,):
+            if v is None:
+                one, plan = scenes.take(np.array([c.window])), scenes.arrays["ego_xy"][c.window, scenes.n_hist:]
+            else:
+                one, plan = constant_speed_ego(scenes, c.window, v, routeset)
+            steps = [_step(predictor, cost_model, routeset, one, 0, plan, r, n_particles, seed, **filter_kw) for r in r_grid]
+            rates.append([s.collision_rate for s in steps])
+            learned.append(steps[0].collision_rate_learned)
+            where.append((int(c.window), v))
+    rates = np.array(rates).reshape(len(where), len(r_grid))
+    return {
+        "r": [float(r) for r in r_grid],
+        "collision_rate": [float(x) for x in rates.mean(0)] if len(where) else [],
+        "n_scenes": len(where),
+        "collision_rate_learned": float(np.mean(learned)) if learned else None,
+        "ego": ego,
+        "n_windows": len(cands),
+        "n_scenes_colliding_at_r0": int((rates[:, 0] > 0).sum()) if len(where) else 0,
+    }
+
+
+def _cases(scenes, routeset, predictor, cost_model, w, speeds, r_values, n_particles, seed, filter_kw):
+    cases = []
+    for v in speeds:
+        one, plan = constant_speed_ego(scenes, w, v, routeset)
+        fe = feasibility(one, v, routeset)
+        steps = [_step(predictor, cost_model, routeset, one, 0, plan, r, n_particles, seed, **filter_kw) for r in r_values]
+        cases.append({
+            "ego_speed": float(v), "feasible": bool(fe.feasible), "avoidable_by_pred": bool(fe.b_brakes_ok),
+            "collision_rate_cvae": float(steps[0].collision_rate_learned),
+            "collision_rate_filter": float(steps[0].collision_rate),
+            "collision_rate_filter_by_r": {f"{r:g}": float(s.collision_rate) for r, s in zip(r_values, steps)},
+            "n_s": int(steps[0].n_s), "widened": bool(steps[0].widened),
+        })
+    return cases
+
+
+def corner_cases(scenes, routeset, predictor, cost_model, speeds=SPEEDS, r_values=(1.0, 2.0), rank=0,
+                 n_particles=1000, seed=0, all_candidates=True, **filter_kw):
+    """The four corner cases on the ``rank``-th candidate scene (and, by default, a summary of
+    the same four cases on every candidate scene, so that a result is not one scene's).
+
+    Returns
+    -------
+    dict
+        ``scene`` (file, ids, window, arrival times) and ``cases``: per speed, ``feasible``
+        (the paper's check: either vehicle can avoid the collision by braking at 4 m/s²),
+        ``avoidable_by_pred``, ``collision_rate_cvae`` (the kept CVAE samples against the
+        plan: the pure-learning prediction), ``collision_rate_filter`` (the filter at the
+        first of ``r_values``), ``collision_rate_filter_by_r``, ``n_s`` and ``widened``;
+        with ``all_candidates``, ``all_candidates``: over every candidate scene and speed, the
+        number of cases, of cases where the CVAE collides, of cases where the filter's rate
+        exceeds the CVAE's, and the largest filter rate at each r over the feasible cases.
+    """
+    cands = corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)
+    if rank >= len(cands):
+        raise ValueError(f"only {len(cands)} windows qualify for the corner cases, rank {rank} asked")
+    c = cands[rank]
+    a = scenes.arrays
+    cases = _cases(scenes, routeset, predictor, cost_model, c.window, speeds, r_values, n_particles, seed, filter_kw)
+    scene = {"file": scenes.meta["files"][int(a["file"][c.window])], "ego_id": int(a["ego_id"][c.window]),
+             "pred_id": int(a["pred_id"][c.window]), "t0": int(a["t0"][c.window]), "window": int(c.window),
+             "rank": int(rank), "n_candidates": len(cands), "t_pred_s": c.t_pred, "t_ego_at_mean_speed_s": c.t_ego_at_mid}
+    out = {"scene": scene, "r": [float(r) for r in r_values], "cases": cases}
+    if all_candidates:
+        every = [x for k in cands for x in _cases(scenes, routeset, predictor, cost_model, k.window, speeds,
+                                                  r_values, n_particles, seed, filter_kw)]
+        feas = [x for x in every if x["feasible"]]
+        out["all_candidates"] = {
+            "n_scenes": len(cands), "n_cases": len(every),
+            "n_cases_cvae_collides": sum(x["collision_rate_cvae"] > 0 for x in every),
+            "n_cases_filter_above_cvae": sum(x["collision_rate_filter"] > x["collision_rate_cvae"] for x in every),
+            "max_filter_rate_feasible_by_r": {f"{r:g}": max([x["collision_rate_filter_by_r"][f"{r:g}"] for x in feas], default=None)
+                                              for r in r_values},
+            "mean_cvae_rate": float(np.mean([x["collision_rate_cvae"] for x in every])),
+            "mean_filter_rate": float(np.mean([x["collision_rate_filter"] for x in every])),
+        }
+    return out
