@@ -138,22 +138,35 @@ def test_streaming_observations_match_the_scene_window(stream, ft_routes, ft_fil
     H = scenes.n_hist
     buf = ObservationBuffer()
     a = scenes.arrays
+    f3 = _filter(stream, ft_routes, seed=4).track(int(a["ego_id"][w]), int(a["pred_id"][w]))
+    plan = a["ego_xy"][w, H:]
     for k in range(H):
         t = (a["t0"][w] - 2 * (H - 1 - k)) / 10.0
-        for role in ("ego", "pred"):
-            assert buf.add(Observation(t, int(a[f"{role}_id"][w]), *a[f"{role}_xy"][w, k], *a[f"{role}_v"][w, k],
-                                       a[f"{role}_psi"][w, k], *a[f"{role}_dims"][w])) is None
+        z = [Observation(t, int(a[f"{role}_id"][w]), *a[f"{role}_xy"][w, k], *a[f"{role}_v"][w, k],
+                         a[f"{role}_psi"][w, k], *a[f"{role}_dims"][w]) for role in ("ego", "pred")]
+        for ob in z:
+            assert buf.add(ob) is None
         assert (buf.window(int(a["ego_id"][w]), int(a["pred_id"][w])) is None) == (k < H - 1)
+        r3 = f3.update(z, ego_plan=plan)  # filterpy's verb on this step's observations
+        assert (r3 is None) == (k < H - 1)
     one = scenes.take(np.array([w]))
     # surrounding vehicles are not in this buffer: compare without them
     one.arrays["surr_xy"][:] = np.nan
     one.arrays["surr_dims"][:] = np.nan
     f1, f2 = _filter(stream, ft_routes, seed=4), _filter(stream, ft_routes, seed=4)
-    plan = a["ego_xy"][w, H:]
     r1 = f1.step(one, 0, ego_plan=plan)
-    r2 = f2.update(buf, int(a["ego_id"][w]), int(a["pred_id"][w]), ego_plan=plan)
+    r2 = f2.track(int(a["ego_id"][w]), int(a["pred_id"][w]), buffer=buf).update([], ego_plan=plan)
     np.testing.assert_allclose(r1.pred_xy, r2.pred_xy, atol=1e-9)
-    assert f2.predict() is r2.pred_xy
+    np.testing.assert_allclose(r1.pred_xy, r3.pred_xy, atol=1e-9)
+    assert f2.predict() is r2.pred_xy and f3.predict() is r3.pred_xy
+    # an odd observation is flagged and dropped, and the next step still runs
+    bad = Observation(t + 0.2, int(a["pred_id"][w]), float("nan"), 0.0, 0.0, 0.0, 0.0, 4.0, 2.0)
+    assert f3.update([bad]) is None and f3.predict() is r3.pred_xy
+    assert len(f3.flags) == 2 and "not finite" in f3.flags[0] and "no new observation" in f3.flags[1]
+    nxt = [Observation(t + 0.2, int(a[f"{role}_id"][w]), *a[f"{role}_xy"][w, H], *a[f"{role}_v"][w, H],
+                       a[f"{role}_psi"][w, H], *a[f"{role}_dims"][w]) for role in ("ego", "pred")]
+    r4 = f3.update(nxt)  # the next good observations: the stream goes on
+    assert r4 is not None and np.isfinite(r4.pred_xy).all() and r4.ratio_updated
 
 
 def test_odd_observations_are_flagged_and_the_stream_carries_on():

@@ -1,6 +1,7 @@
 """Algorithm 1 as a particle filter step over a scene window, or over a stream of observations
-through :class:`~particlepred.smc.stream.ObservationBuffer` and the filterpy-style verbs
-``update`` / ``predict`` (the paper's experiments are not built yet; see the README).
+through filterpy's verbs: :meth:`PredictionFilter.track` names the pair, ``update(z)`` takes
+each time step's :class:`~particlepred.adapters.Observation` list, ``predict()`` returns the
+last prediction.
 
 One :meth:`PredictionFilter.step` at a window:
 
@@ -10,13 +11,24 @@ One :meth:`PredictionFilter.step` at a window:
 2. keep those whose ego trajectory ends within ``keep_tol_m`` of the ego plan (N_s). If fewer
    than ``min_survivors`` do, keep the ``min_survivors`` closest instead and flag it: the
    conditional is then approximated by nearest neighbours rather than left empty;
-3. the MPC optimum of the pred given the plan;
+3. the MPC optimum of the pred given the plan (warm-started from the previous step's);
 4. add N_opt = round(r · N_s) copies of it;
-5. log-weights -C / T under the IRL cost;
+5. log-weights under the IRL cost C (below);
 6. resample N (systematic by default, from the filter's generator).
 
 Without a plan, the ego's own predicted marginal stands in: every sample survives, and the
 MPC plans against the mean of the ego samples.
+
+**Weights.** N_opt = r·N_s copies with equal weights already make the set the mixture
+(1 − ρ)·p_s + ρ·δ_opt, ρ = r / (1 + r). The paper then weights every particle by exp(−C)
+(``weighting="paper"``). Under the fitted cost a colliding step costs about 200 (θ_interaction
+over its tiny training mean), so exp(−C) removes colliding learned samples even at r = 0,
+where the paper's Fig. 6 shows the pure-learning rate. The default ``"tempered"`` weights are
+exp(−ρ·C / T): at r = 0 the filter returns the CVAE's conditional unchanged, and as ρ → 1 it
+tends to the paper's exp(−C). This reads ρ as a Boltzmann rationality coefficient on top of
+the learned habit, p(ξ) ∝ p_s(ξ)·exp(−ρ C(ξ)). On the corner-case scenes of the validation
+and test recordings the two weightings gave the same sweep (there, the learned samples of a
+colliding scene all collide), so the choice shows where learned samples mix.
 """
 
 from __future__ import annotations
@@ -73,6 +85,31 @@ class PredictionFilter:
         ``(log_weights, generator, n) -> indices``.
     seed : int
         Seeds the filter's numpy and torch generators.
+    keep_tol_m, min_survivors : float, int
+        Plan conditioning: ego end points within ``keep_tol_m`` of the plan's survive; fewer
+        than ``min_survivors`` widens to the nearest ones (flagged).
+    obs_sigma_m : float
+        Kernel width of the ρ likelihoods.
+    temperature : float
+        T in the weights; 1 is the scale the max-ent IRL fit calibrated.
+    weighting : {"tempered", "paper"}
+        exp(−ρ C / T) (default) or exp(−C / T); see the module docstring.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from particlepred.geometry.routeset import RouteSet
+    >>> from particlepred.learning.predictor import CVAEPredictor
+    >>> from particlepred.planning.irl import CostModel
+    >>> from particlepred.resources import data_dir, models_dir, routeset_path
+    >>> from particlepred.scenes.build import build_scenes
+    >>> rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
+    >>> sc = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs)
+    >>> f = PredictionFilter(CVAEPredictor.load(models_dir() / "cvae-ft-1s"),
+    ...                      CostModel.load(models_dir() / "irl-ft" / "cost.json"), rs, n_particles=200, seed=0)
+    >>> res = f.step(sc, 0, ego_plan=sc.ego_xy[0, sc.n_hist:])
+    >>> res.pred_xy.shape, bool(np.isfinite(res.pred_xy).all()), 0.0 <= res.collision_rate <= 1.0
+    ((200, 5, 2), True, True)
     """
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
@@ -93,20 +130,63 @@ class PredictionFilter:
         self._last_u = None  # the last optimum's controls, to warm-start the next SCP
         self.timings = {}  # seconds per stage of the last step, for benchmarks/bench_filter.py
         self.last = None  # the last StepResult
+        self.pair, self.buffer = None, None  # set by track(); update(z) feeds the buffer
+        self._stepped = None  # the pair's observation times at the last update step
+        self.flags = []  # observations update(z) dropped, with why
 
     # -- filterpy-style verbs -----------------------------------------------------------------
-    def update(self, buffer, ego_id, pred_id, ego_plan=None):
-        """Step on the newest observations in ``buffer`` (an :class:`~particlepred.smc.stream.
-        ObservationBuffer`); returns the StepResult, or None while a history is incomplete."""
-        window = buffer.window(ego_id, pred_id)
+    def track(self, ego_id, pred_id, buffer=None):
+        """Choose the pair that :meth:`update` predicts (and optionally a shared buffer)."""
+        from particlepred.smc.stream import ObservationBuffer
+
+        self.pair = (int(ego_id), int(pred_id))
+        self.buffer = ObservationBuffer() if buffer is None else buffer
+        return self
+
+    def update(self, z, ego_plan=None):
+        """filterpy's ``update(z)``: take this time step's observations and step.
+
+        Parameters
+        ----------
+        z : Observation or iterable of Observation
+            The tracker's output at this time (the ego, the pred and any surrounding vehicles);
+            observations of other tracks feed the surrounding-vehicle features. Call
+            :meth:`track` first to name the pair.
+        ego_plan : ndarray (F, 2), optional
+
+        Returns
+        -------
+        StepResult or None
+            None while a history is incomplete, or when ``z`` brought nothing new of the pair
+            (the last prediction stays in :meth:`predict`). Odd observations (NaN, time going
+            backwards) are dropped and listed in ``self.flags``; the stream carries on.
+        """
+        if getattr(self, "pair", None) is None:
+            raise ValueError("call track(ego_id, pred_id) before update(z)")
+        for ob in [z] if hasattr(z, "track_id") else list(z):
+            problem = self.buffer.add(ob)
+            if problem is not None:
+                self.flags.append(problem)
+        window = self.buffer.window(*self.pair)
         if window is None:
             return None
+        key = tuple(self.buffer.tracks[i][-1].t for i in self.pair)
+        if key == self._stepped:  # nothing new of the pair: stepping again would count it twice
+            self.flags.append(f"no new observation of the pair {self.pair} after t={key}")
+            return None
+        self._stepped = key
         self.last = self.step(window, 0, ego_plan)
         return self.last
 
     def predict(self):
-        """The last prediction: resampled pred trajectories (N, F, 2), or None before the first."""
+        """filterpy's ``predict()``: the last prediction, resampled pred trajectories (N, F, 2),
+        or None before the first step. The filter predicts inside :meth:`update` (a step needs
+        the new observation's history), so this only reads it."""
         return None if self.last is None else self.last.pred_xy
+
+    def _kernel(self, obs, centres):
+        d2 = np.sum((centres - obs) ** 2, axis=-1)
+        return float(np.mean(np.exp(-0.5 * d2 / self.obs_sigma_m**2)) / (2 * np.pi * self.obs_sigma_m**2))
 
     def _warm_start(self):
         """The previous optimum shifted by one step, its last control repeated (the MPC drops
@@ -128,10 +208,6 @@ class PredictionFilter:
             beta *= r / (1.0 + r) if np.isfinite(r) else 1.0
         c = np.concatenate([c_kept, np.full(n_opt, c_opt)])
         return np.where(np.isfinite(c), -beta * c, -np.inf)
-
-    def _kernel(self, obs, centres):
-        d2 = np.sum((centres - obs) ** 2, axis=-1)
-        return float(np.mean(np.exp(-0.5 * d2 / self.obs_sigma_m**2)) / (2 * np.pi * self.obs_sigma_m**2))
 
     def step(self, scenes, w, ego_plan=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None."""
