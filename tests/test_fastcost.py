@@ -56,3 +56,34 @@ def test_state_cost_of_a_rollout_equals_the_control_cost(setup):
     for p, u in zip(P, U):
         _, s, d = fastcost.rollout(u, p)
         assert fastcost.state_cost(s, d, p, w, cm.v_limit) == pytest.approx(fastcost.control_cost(u, p, w, cm.v_limit), rel=1e-12)
+
+
+def test_numba_kernel_matches_the_numpy_mirror(setup):
+    from particlepred.planning import _kernels
+    from particlepred.planning.features import GAP_SCALE_M
+
+    P, U, cm = setup
+    w = cm.theta / cm.scales
+    rng = np.random.default_rng(1)
+    for p, u in zip(P, U):
+        uu = u + rng.normal(0, 0.5, u.shape)
+        c, g = _kernels.cost_and_grad(uu, p.s0, p.v0, p.d0, p.a0, p.dt, np.asarray(p.path_s, float),
+                                      np.asarray(p.path_xy, float), np.asarray(p.path_heading, float),
+                                      np.asarray(p.ego_xy, float), p.r_sum, w, cm.v_limit, GAP_SCALE_M)
+        assert c == pytest.approx(fastcost.control_cost(uu, p, w, cm.v_limit), rel=1e-11)
+        np.testing.assert_allclose(g, fastcost.interaction_grad(uu, p, w[0]), rtol=1e-9, atol=1e-13)
+
+
+def test_batched_numba_state_costs_match_the_numpy_mirror(setup):
+    from particlepred.planning import _kernels
+    from particlepred.planning.features import GAP_SCALE_M
+
+    P, U, cm = setup
+    w = cm.theta / cm.scales
+    rng = np.random.default_rng(2)
+    for p, u in zip(P, U):
+        _, s, d = fastcost.rollout(u + rng.normal(0, 0.5, (50,) + u.shape), p)
+        got = _kernels.state_costs(s, d, p.s0, p.v0, p.a0, p.dt, np.asarray(p.path_s, float),
+                                   np.asarray(p.path_xy, float), np.asarray(p.path_heading, float),
+                                   np.asarray(p.ego_xy, float), p.r_sum, w, cm.v_limit, GAP_SCALE_M)
+        np.testing.assert_allclose(got, fastcost.state_cost(s, d, p, w, cm.v_limit), rtol=1e-11)

@@ -57,6 +57,18 @@ def kf_gains(cfg, n_obs):
     return kf, gains
 
 
+_GAINS = {}
+
+
+def _cached_gains(cfg, n_obs):
+    # the gains depend on (cfg, n_obs) only: the filter asks for the same ones every step
+    key = (cfg, n_obs)
+    if key not in _GAINS:
+        kf, gains = kf_gains(cfg, n_obs)
+        _GAINS[key] = (kf.F.copy(), kf.H.copy(), [g.copy() for g in gains])
+    return _GAINS[key]
+
+
 def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig()):
     """Filter each history with the CA Kalman filter and extrapolate it.
 
@@ -80,8 +92,7 @@ def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig()):
     [6.0, 0.0]
     """
     W, H, _ = hist_xy.shape
-    kf, gains = kf_gains(cfg, H)
-    F, Hm = kf.F, kf.H
+    F, Hm, gains = _cached_gains(cfg, H)
     x = np.zeros((W, 6))
     x[:, 0], x[:, 3] = hist_xy[:, 0, 0], hist_xy[:, 0, 1]
     x[:, 1], x[:, 4] = v_first[:, 0], v_first[:, 1]

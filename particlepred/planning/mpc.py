@@ -25,7 +25,7 @@ import torch
 
 from particlepred.planning.fastcost import control_cost, interaction_grad, path_point
 from particlepred.planning.fastcost import rollout as fast_rollout
-from particlepred.planning.features import FEATURES, cost
+from particlepred.planning.features import FEATURES, GAP_SCALE_M, cost
 
 A_MIN, A_MAX, W_MAX = -4.0, 2.5, 1.0
 
@@ -64,19 +64,27 @@ class _OSQPSubproblem:
         Pw = 2 * (self.sd**2 * dt**2 * L.T @ L + rho * I)
         P = sparse.block_diag([Pa, Pw], format="csc")
         A = sparse.vstack([sparse.eye(2 * F), sparse.csc_matrix(np.hstack([dt * L, np.zeros((F, F))]))], format="csc")
+        # q is affine in (a0, v0 - v_limit, d0) and the iterate: precompute its fixed parts
+        e0 = np.zeros(F)
+        e0[0] = 1.0
+        self.qa_a0 = -2 * self.sj**2 * D.T @ e0
+        self.qa_v = 2 * self.sv**2 * dt * L.T @ np.ones(F)
+        self.qw_d = 2 * self.sd**2 * dt * L.T @ np.ones(F)
         self.solver = osqp.OSQP()
         self.solver.setup(sparse.triu(P, format="csc"), np.zeros(2 * F), A, -np.ones(3 * F), np.ones(3 * F),
                           verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=False, warm_starting=True,
                           max_iter=20000)
 
     def solve(self, p, v_limit, g, u_k, delta):
-        F, dt, rho, L, D = self.F, self.dt, self.rho, self.L, self.D
-        j_off = np.zeros(F)
-        j_off[0] = self.sj * p.a0
-        qa = 2 * (-self.sj * D.T @ j_off + self.sv**2 * dt * L.T @ np.full(F, p.v0 - v_limit) - rho * u_k[:, 0]) + g[:, 0]
-        qw = 2 * (self.sd**2 * dt * L.T @ np.full(F, p.d0) - rho * u_k[:, 1]) + g[:, 1]
-        lo = np.concatenate([np.maximum(A_MIN, u_k[:, 0] - delta), np.maximum(-W_MAX, u_k[:, 1] - delta), np.full(F, -p.v0)])
-        hi = np.concatenate([np.minimum(A_MAX, u_k[:, 0] + delta), np.minimum(W_MAX, u_k[:, 1] + delta), np.full(F, np.inf)])
+        F, rho = self.F, self.rho
+        qa = p.a0 * self.qa_a0 + (p.v0 - v_limit) * self.qa_v - 2 * rho * u_k[:, 0] + g[:, 0]
+        qw = p.d0 * self.qw_d - 2 * rho * u_k[:, 1] + g[:, 1]
+        box = np.array([[A_MIN, A_MAX], [-W_MAX, W_MAX]])
+        lo = np.empty(3 * F)
+        hi = np.empty(3 * F)
+        lo[: 2 * F] = np.maximum(box[:, 0], u_k - delta).T.ravel()
+        hi[: 2 * F] = np.minimum(box[:, 1], u_k + delta).T.ravel()
+        lo[2 * F:], hi[2 * F:] = -p.v0, np.inf
         if (lo > hi).any():
             return None, "infeasible trust region"
         self.solver.update(q=np.concatenate([qa, qw]), l=lo, u=hi)
@@ -169,6 +177,20 @@ class MPC:
             return float(control_cost(np.asarray(u, dtype=np.float64), p, self.weights, self.cm.v_limit))
         return float(cost(torch.as_tensor(u, dtype=torch.float64), p, self.cm.theta, self.cm.scales, self.cm.v_limit))
 
+    def _cost_grad(self, u, p):
+        """(C(u), ∂ interaction / ∂u): one fused numba pass for ``"osqp"``, torch for ``"cvxpy"``."""
+        if self.backend == "osqp":
+            from particlepred.planning import _kernels
+
+            return _kernels.cost_and_grad(np.ascontiguousarray(u, dtype=np.float64), p.s0, p.v0, p.d0, p.a0, p.dt,
+                                          self._arr(p.path_s), self._arr(p.path_xy), self._arr(p.path_heading),
+                                          self._arr(p.ego_xy), p.r_sum, self.weights, self.cm.v_limit, GAP_SCALE_M)
+        return self.true_cost(u, p), self._interaction_grad(u, p)
+
+    @staticmethod
+    def _arr(x):
+        return np.ascontiguousarray(x, dtype=np.float64)
+
     def _interaction_grad(self, u, p):
         if self.backend == "osqp":
             return interaction_grad(np.asarray(u, dtype=np.float64), p, self.weights[0])
@@ -212,10 +234,10 @@ class MPC:
             if u0 is not None and not self.feasible(u0, p):
                 u0 = None  # an infeasible guess could be returned as "best": start from zero
             u = np.zeros((self.F, 2)) if u0 is None else np.asarray(u0, dtype=np.float64)
-            best, best_c = u, self.true_cost(u, p)
+            best, (best_c, best_g) = u, self._cost_grad(u, p)
             delta, status, it = 2.0, "optimal", 0
             for it in range(1, self.max_iter + 1):
-                cand, st = self.sub.solve(p, self.cm.v_limit, self._interaction_grad(best, p), best, delta)
+                cand, st = self.sub.solve(p, self.cm.v_limit, best_g, best, delta)
                 if cand is None:
                     if it == 1 and u0 is None:
                         raise RuntimeError(f"solver status {st}")
@@ -223,10 +245,10 @@ class MPC:
                     break
                 if np.max(np.abs(cand - best)) < 1e-5:
                     break  # converged: the subproblem's optimum is the current iterate
-                c = self.true_cost(cand, p)
+                c, g = self._cost_grad(cand, p)
                 if c < best_c - 1e-9:
                     gain = best_c - c
-                    best, best_c = cand, c
+                    best, best_c, best_g = cand, c, g
                     if gain < 1e-7 * max(1.0, abs(c)):
                         break
                 else:
