@@ -117,12 +117,20 @@ def cmd_demo(args):
     from particlepred.resources import models_dir
     from particlepred.viz import plot_rho_history
 
-    model, cost = models_dir() / "cvae-ft-1s", models_dir() / "irl-ft" / "cost.json"
+    from pathlib import Path
+
+    model = Path(args.model) if args.model else models_dir() / "cvae-ft-1s"
+    cost = Path(args.irl) if args.irl else models_dir() / "irl-ft" / "cost.json"
+    for given, path in ((args.model, model), (args.irl, cost)):
+        if given and not path.exists():
+            raise ParticlepredError(f"{path}: no such model")
     if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and model.exists() and cost.exists():
         first = scenes.subset_files(scenes.meta["files"][:1])
         print(f"prediction filter (N = 1000) along the longest pair of {first.meta['files'][0]}, ego plan = its recorded future:")
         out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), cost)
         write_json(out, os.path.join(args.out_dir, "stream.json"))
+        if args.json:
+            write_json(out, args.json)
         fig = plot_rho_history(out["steps"], posteriors=posts, title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}")
         save_figure(fig, os.path.join(args.out_dir, "rho.png"))
         print(f"  rho posterior figure: {os.path.join(args.out_dir, 'rho.png')}")
@@ -412,6 +420,9 @@ def build_parser():
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--future-s", type=float, default=1.0, choices=[1.0, 3.0])
     p.add_argument("--out-dir", default="particlepred-demo", help="where figures and JSON go")
+    p.add_argument("--model", help="1 s CVAE model folder (default: models/cvae-ft-1s)")
+    p.add_argument("--irl", help="IRL cost file (default: models/irl-ft/cost.json)")
+    p.add_argument("--json", help="also write the filter's per-step history here")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -26,13 +26,19 @@ def test_scenes_command_writes_npz_and_summary(tmp_path):
 
 
 def test_demo_writes_figure_and_summary(tmp_path):
-    rc = main(["demo", "--out-dir", str(tmp_path)])
+    rc = main(["demo", "--out-dir", str(tmp_path), "--json", str(tmp_path / "again.json")])
     assert rc == 0
+    assert (tmp_path / "again.json").read_text() == (tmp_path / "stream.json").read_text()
     assert (tmp_path / "scene.png").stat().st_size > 10_000
     assert json.loads((tmp_path / "summary.json").read_text())["n_pairs"] == 81
     steps = json.loads((tmp_path / "stream.json").read_text())["steps"]
     assert len(steps) > 3 and all(0.0 <= s["rho_mean"] <= 1.0 for s in steps)
     assert (tmp_path / "rho.png").stat().st_size > 10_000
+
+
+def test_demo_with_a_missing_model_is_one_line(tmp_path, capsys):
+    assert main(["demo", "--out-dir", str(tmp_path), "--model", str(tmp_path / "nope")]) == 2
+    assert "no such model" in capsys.readouterr().err
 
 
 def _dataset_copy(tmp_path):
