@@ -182,3 +182,33 @@ def test_odd_observations_are_flagged_and_the_stream_carries_on():
     assert len(buf.tracks[1]) == 2
     # a gap restarts the history instead of pretending the points are 0.2 s apart
     assert buf.add(Observation(1.0, 1, 1.0, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None and len(buf.tracks[1]) == 1
+
+
+@pytest.mark.parametrize("follow", ["optimum", "sample"])
+def test_filter_rho_follows_what_the_observed_pred_does(stream, ft_routes, follow):
+    """Through the whole filter: at each step the 'observed' pred position is set to where the
+    previous step's MPC optimum (or its farthest learned sample from it) put it; ρ's mean must
+    rise (fall) from its prior 0.5 and stay normalised."""
+    scenes, ws, _, _ = stream
+    H = scenes.n_hist
+    f = _filter(stream, ft_routes, seed=5)
+    w = ws[0]
+    one = scenes.take(np.array([w]))
+    means = []
+    for k in range(4):
+        r = f.step(one, 0, ego_plan=scenes.ego_xy[w, H:])
+        means.append(r.rho_mean)
+        opt1, surv1 = f._previous
+        far = surv1[np.argmax(np.hypot(*(surv1 - opt1).T))]
+        nxt = scenes.take(np.array([w]))
+        # shift the history by one step and put the chosen point at t0
+        for key in ("pred_xy", "ego_xy"):
+            nxt.arrays[key][0, : H - 1] = one.arrays[key][0, 1:H]
+        nxt.arrays["pred_xy"][0, H - 1] = opt1 if follow == "optimum" else far
+        nxt.arrays["ego_xy"][0, H - 1] = scenes.ego_xy[w, H]
+        one = nxt
+    assert np.isclose(f.ratio.p.sum(), 1.0)
+    if follow == "optimum":
+        assert means[-1] > means[1] and means[-1] > 0.5
+    else:
+        assert means[-1] < means[1] and means[-1] < 0.5
