@@ -197,3 +197,38 @@ def test_shipped_theta_explains_unseen_demonstrations_better_than_hand_set(ft_fi
     fitted = float(laplace_loglik(cost_model.theta, g, h, cost_model.scales))
     handset = float(laplace_loglik(np.ones(len(FEATURES)), g, h, cost_model.scales))
     assert fitted > handset
+
+
+def _parked_ego_problems(probs):
+    """Each problem with the ego parked on the pred's path v0·1 s + 3 m ahead: the
+    interaction term dominates and the optimum must brake (its gradient matters)."""
+    out = []
+    for p in probs[0][:6]:
+        i = np.searchsorted(p.path_s, p.s0 + max(p.v0, 2.0) * 1.0 + 3.0)
+        out.append(dataclasses.replace(p, ego_xy=np.repeat(p.path_xy[min(i, len(p.path_xy) - 1)][None], len(p.ego_xy), 0)))
+    return out
+
+
+def test_backends_agree_where_the_interaction_term_matters(probs, cost_model):
+    fast, ref = MPC(cost_model), MPC(cost_model, backend="cvxpy")
+    braked = 0
+    for p in _parked_ego_problems(probs):
+        a, b = fast.optimum(p), ref.optimum(p)
+        assert a.cost == pytest.approx(b.cost, rel=1e-3, abs=1e-3)
+        assert np.abs(a.u - b.u).max() < 0.05
+        braked += a.u[:, 0].min() < -1.0
+    assert braked >= 4  # the parked ego really shapes the optimum
+
+
+def test_a_feasible_warm_start_reaches_the_cold_start_optimum(probs, cost_model):
+    mpc = MPC(cost_model)
+    checked = 0
+    for p in _parked_ego_problems(probs) + list(probs[0][:10]):
+        cold = mpc.optimum(p)
+        shifted = np.concatenate([cold.u[1:], cold.u[-1:]], 0)  # what the filter passes next step
+        if not mpc.feasible(shifted, p):
+            continue
+        warm = mpc.optimum(p, u0=shifted)
+        assert not warm.fallback and warm.cost <= cold.cost + 1e-3 * max(1.0, abs(cold.cost))
+        checked += 1
+    assert checked >= 6

@@ -212,3 +212,59 @@ def test_filter_rho_follows_what_the_observed_pred_does(stream, ft_routes, follo
         assert means[-1] > means[1] and means[-1] > 0.5
     else:
         assert means[-1] < means[1] and means[-1] < 0.5
+
+
+def _obs(scenes, w, role, k, t, **change):
+    from particlepred.adapters import Observation
+
+    a = scenes.arrays
+    ob = dict(t=t, track_id=int(a[f"{role}_id"][w]), x=a[f"{role}_xy"][w, k, 0], y=a[f"{role}_xy"][w, k, 1],
+              vx=a[f"{role}_v"][w, k, 0], vy=a[f"{role}_v"][w, k, 1], heading=a[f"{role}_psi"][w, k],
+              length=a[f"{role}_dims"][w, 0], width=a[f"{role}_dims"][w, 1])
+    ob.update(change)
+    return Observation(**ob)
+
+
+def test_update_waits_for_both_vehicles_and_resets_on_a_new_pair(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    w, H = ws[0], scenes.n_hist
+    a = scenes.arrays
+    f = _filter(stream, ft_routes, seed=2).track(int(a["ego_id"][w]), int(a["pred_id"][w]))
+    for k in range(H):
+        r = f.update([_obs(scenes, w, role, k, 0.2 * k) for role in ("ego", "pred")])
+    assert r is not None
+    first_mean = r.rho_mean
+    # a good ego observation with a NaN pred one: no step (the histories would end at different times)
+    z = [_obs(scenes, w, "ego", H, 0.2 * H), _obs(scenes, w, "pred", H, 0.2 * H, x=float("nan"))]
+    assert f.update(z) is None and any("waiting for both" in m for m in f.flags)
+    assert f.predict() is r.pred_xy
+    # the pred's observation arrives: the step runs and ρ is updated from the last prediction
+    r2 = f.update([_obs(scenes, w, "pred", H, 0.2 * H)])
+    assert r2 is not None and r2.ratio_updated
+    # a new pair starts from the prior, with no optimum or samples of the old one
+    f.track(int(a["ego_id"][w]), int(a["pred_id"][w]))
+    assert f._previous is None and f.last is None and f.ratio.mean == pytest.approx(0.5)
+    assert first_mean == pytest.approx(0.5)
+
+
+def test_a_bad_plan_is_refused_or_flagged(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    f = _filter(stream, ft_routes, seed=0)
+    with pytest.raises(ValueError, match="ego_plan"):
+        f.step(scenes, ws[0], ego_plan=np.zeros((3, 2)))
+    nan_plan = np.full((5, 2), np.nan)
+    r = f.step(scenes, ws[0], ego_plan=nan_plan)
+    assert np.isfinite(r.pred_xy).all() and r.n_s == 200 and "NaN" in f.flags[-1]
+    with pytest.raises(ValueError, match="temperature"):
+        _filter(stream, ft_routes, temperature=0.0)
+
+
+def test_paper_weighting_is_exp_minus_cost_and_tempered_scales_it_by_rho(stream, ft_routes):
+    c_kept, c_opt = np.array([1.0, 3.0, np.inf]), 0.5
+    for r, rho in ((0.0, 0.0), (1.0, 0.5), (3.0, 0.75)):
+        paper = _filter(stream, ft_routes, ratio=FixedRatio(r), weighting="paper")._log_weights(c_kept, c_opt, 2)
+        temp = _filter(stream, ft_routes, ratio=FixedRatio(r))._log_weights(c_kept, c_opt, 2)
+        np.testing.assert_array_equal(paper, [-1.0, -3.0, -np.inf, -0.5, -0.5])
+        np.testing.assert_array_equal(temp, [-rho * 1.0, -rho * 3.0, -np.inf, -rho * 0.5, -rho * 0.5])
+    with pytest.raises(ValueError, match="weighting"):
+        _filter(stream, ft_routes, weighting="uniform")

@@ -24,7 +24,8 @@ MPC plans against the mean of the ego samples.
 (``weighting="paper"``). Under the fitted cost a colliding step costs about 200 (θ_interaction
 over its tiny training mean), so exp(−C) removes colliding learned samples even at r = 0,
 where the paper's Fig. 6 shows the pure-learning rate. The default ``"tempered"`` weights are
-exp(−ρ·C / T): at r = 0 the filter returns the CVAE's conditional unchanged, and as ρ → 1 it
+exp(−ρ·C / T): at r = 0 the filter returns the CVAE's conditional unchanged (but for
+samples whose cost is not finite, which get weight 0), and as ρ → 1 it
 tends to the paper's exp(−C). This reads ρ as a Boltzmann rationality coefficient on top of
 the learned habit, p(ξ) ∝ p_s(ξ)·exp(−ρ C(ξ)). On the corner-case scenes of the validation
 and test recordings the two weightings gave the same sweep (there, the learned samples of a
@@ -34,6 +35,7 @@ colliding scene all collide), so the choice shows where learned samples mix.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +48,7 @@ from particlepred.planning.features import GAP_SCALE_M
 from particlepred.planning.mpc import MPC
 from particlepred.smc.ratio import RatioPosterior
 from particlepred.smc.resampling import ess, normalized, systematic
+from particlepred.smc.stream import DT
 
 
 @dataclass
@@ -117,6 +120,8 @@ class PredictionFilter:
                  weighting="tempered"):
         if weighting not in ("tempered", "paper"):
             raise ValueError(f"weighting must be 'tempered' or 'paper', got {weighting!r}")
+        if not (np.isfinite(temperature) and temperature > 0):
+            raise ValueError(f"temperature must be finite and > 0, got {temperature!r}")
         self.weighting = weighting
         self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
         self.n, self.keep_tol_m, self.min_survivors = n_particles, keep_tol_m, min_survivors
@@ -132,7 +137,7 @@ class PredictionFilter:
         self.last = None  # the last StepResult
         self.pair, self.buffer = None, None  # set by track(); update(z) feeds the buffer
         self._stepped = None  # the pair's observation times at the last update step
-        self.flags = []  # observations update(z) dropped, with why
+        self.flags = deque(maxlen=1000)  # what was dropped or replaced (observations, plans), with why
 
     # -- filterpy-style verbs -----------------------------------------------------------------
     def track(self, ego_id, pred_id, buffer=None):
@@ -141,10 +146,22 @@ class PredictionFilter:
 
         self.pair = (int(ego_id), int(pred_id))
         self.buffer = ObservationBuffer() if buffer is None else buffer
+        self.reset()
         return self
+
+    def reset(self):
+        """Forget the stream: the previous optimum and samples, the warm start, the last
+        result, and the ρ posterior (back to its prior). :meth:`track` calls it."""
+        self._previous, self._last_u, self._stepped, self.last = None, None, None, None
+        if hasattr(self.ratio, "reset"):
+            self.ratio.reset()
 
     def update(self, z, ego_plan=None):
         """filterpy's ``update(z)``: take this time step's observations and step.
+
+        A step runs once both vehicles of the pair have a full history ending at the same,
+        new time. After a gap (no step 0.2 s before) ρ is not updated, since the last prediction
+        was not for this time.
 
         Parameters
         ----------
@@ -157,8 +174,9 @@ class PredictionFilter:
         Returns
         -------
         StepResult or None
-            None while a history is incomplete, or when ``z`` brought nothing new of the pair
-            (the last prediction stays in :meth:`predict`). Odd observations (NaN, time going
+            None while a history is incomplete, when the pair's last observations differ in
+            time, or when ``z`` brought no new observation of the pred (the last prediction
+            stays in :meth:`predict`; each case is flagged). Odd observations (NaN, time going
             backwards) are dropped and listed in ``self.flags``; the stream carries on.
         """
         if getattr(self, "pair", None) is None:
@@ -170,11 +188,17 @@ class PredictionFilter:
         window = self.buffer.window(*self.pair)
         if window is None:
             return None
-        key = tuple(self.buffer.tracks[i][-1].t for i in self.pair)
-        if key == self._stepped:  # nothing new of the pair: stepping again would count it twice
-            self.flags.append(f"no new observation of the pair {self.pair} after t={key}")
+        t_ego, t_pred = (self.buffer.tracks[i][-1].t for i in self.pair)
+        if abs(t_ego - t_pred) > 1e-6:  # the two histories must end at the same time
+            self.flags.append(f"pair {self.pair}: ego observed at t={t_ego}, pred at t={t_pred}; waiting for both")
             return None
-        self._stepped = key
+        if self._stepped is not None and t_pred <= self._stepped + 1e-6:
+            # nothing new of the pair: stepping again would count the same observation twice
+            self.flags.append(f"no new observation of the pair {self.pair} after t={self._stepped}")
+            return None
+        if self._stepped is not None and abs(t_pred - self._stepped - DT) > 1e-6:
+            self._previous = None  # a gap: the last step's prediction is not for this time
+        self._stepped = t_pred
         self.last = self.step(window, 0, ego_plan)
         return self.last
 
@@ -210,7 +234,8 @@ class PredictionFilter:
 
         ``"paper"``: -C / T for every particle. ``"tempered"`` (default): -ρ C / T, with ρ the
         current rational share r / (1 + r). At r = 0 the filter then returns the CVAE's
-        conditional unchanged (the paper's pure-learning point of Fig. 6); as ρ -> 1 it tends
+        conditional unchanged, but for samples whose cost is not finite (the paper's
+        pure-learning point of Fig. 6); as ρ -> 1 it tends
         to the paper's exp(-C). See the module docstring for why.
         """
         beta = 1.0 / self.temperature
@@ -218,7 +243,8 @@ class PredictionFilter:
             r = float(self.ratio.r)
             beta *= r / (1.0 + r) if np.isfinite(r) else 1.0
         c = np.concatenate([c_kept, np.full(n_opt, c_opt)])
-        return np.where(np.isfinite(c), -beta * c, -np.inf)
+        ok = np.isfinite(c)
+        return np.where(ok, -beta * np.where(ok, c, 0.0), -np.inf)
 
     def step(self, scenes, w, ego_plan=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None."""
@@ -241,6 +267,13 @@ class PredictionFilter:
         out = self.predictor.sample(batch, self.routeset, self.n, self.torch_generator)
         lap("cvae_sample")
         pred_xy, ego_xy = out["xy"][0, :, 0], out["xy"][0, :, 1]
+        if ego_plan is not None:
+            ego_plan = np.asarray(ego_plan, dtype=np.float64)
+            if ego_plan.shape != (self.predictor.n_future, 2):
+                raise ValueError(f"ego_plan must have shape ({self.predictor.n_future}, 2), got {ego_plan.shape}")
+            if not np.isfinite(ego_plan).all():
+                self.flags.append("ego_plan has NaN or inf: the ego's predicted marginal stands in")
+                ego_plan = None
         if ego_plan is None:
             keep = np.arange(self.n)
             plan = ego_xy.mean(0)

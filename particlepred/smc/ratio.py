@@ -54,6 +54,10 @@ class RatioPosterior:
         self.forgetting = forgetting
         self.r_max = r_max
 
+    def reset(self):
+        """Back to the prior (a new pair)."""
+        self.p = self.p0.copy()
+
     def update(self, l_opt, l_s):
         """Bayes update with the two likelihoods; non-finite or all-zero ones leave p unchanged.
 
