@@ -204,3 +204,50 @@ def subsequence_dtw(q, r):
         if prev[j] < out:
             out = prev[j]
     return out / n
+
+
+@njit(cache=True)
+def project_all(P, S, TH, off, xy):
+    """(K, 2) points -> s and d (R, K) on each of R paths packed end to end (``off`` (R + 1,)
+    delimits path r's vertices): one call instead of R, for the route posterior."""
+    R = off.shape[0] - 1
+    K = xy.shape[0]
+    s = np.empty((R, K))
+    d = np.empty((R, K))
+    for r in range(R):
+        a, b = off[r], off[r + 1]
+        sr, dr = to_frenet(P[a:b], S[a:b], TH[a:b], xy)
+        s[r] = sr
+        d[r] = dr
+    return s, d
+
+
+@njit(cache=True)
+def windowed_dtw_all(P, S, TH, off, q, cand, margin):
+    """DTW of the query q (n, 2) against each candidate path's vertices within ``margin`` of
+    the query's arc-length span; inf elsewhere (as :func:`~particlepred.geometry.
+    route_posterior.dtw_distances`, which calls it)."""
+    R = off.shape[0] - 1
+    out = np.full(R, np.inf)
+    for r in range(R):
+        if not cand[r]:
+            continue
+        a, b = off[r], off[r + 1]
+        Sr = S[a:b]
+        sq, _ = to_frenet(P[a:b], Sr, TH[a:b], q)
+        lo = np.searchsorted(Sr, sq.min() - margin)
+        hi = np.searchsorted(Sr, sq.max() + margin)
+        i0 = max(lo - 1, 0)
+        i1 = min(hi + 1, b - a)
+        if i1 - i0 >= 2:
+            ref = P[a + i0:a + i1].copy()
+        else:
+            ref = np.empty((2, 2))
+            if sq.max() < 0:
+                ref[0] = P[a]
+                ref[1] = P[b - 1]
+            else:
+                ref[0] = P[b - 2]
+                ref[1] = P[b - 1]
+        out[r] = subsequence_dtw(q, ref)
+    return out

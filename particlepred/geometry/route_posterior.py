@@ -62,16 +62,8 @@ def dtw_distances(routeset, hist_xy, candidates=None):
         raise ValueError("route posterior: the history has NaN or inf positions")
     R = len(routeset)
     cand = np.ones(R, bool) if candidates is None else np.asarray(candidates, bool)
-    out = np.full(R, np.inf)
-    for r in np.flatnonzero(cand):
-        path = routeset.paths[r]
-        s, _ = path.to_frenet(hist)
-        lo, hi = np.searchsorted(path.s, [s.min() - WINDOW_MARGIN_M, s.max() + WINDOW_MARGIN_M])
-        ref = path.xy[max(lo - 1, 0) : min(hi + 1, len(path.s))]
-        if len(ref) < 2:
-            ref = path.xy[[0, -1]] if s.max() < 0 else path.xy[-2:]
-        out[r] = _kernels.subsequence_dtw(hist, np.ascontiguousarray(ref))
-    return out
+    # each candidate: DTW against its vertices within WINDOW_MARGIN_M of the history's span
+    return _kernels.windowed_dtw_all(*routeset.packed, hist, cand, WINDOW_MARGIN_M)
 
 
 def _log_posterior(dtw, prior, tau):

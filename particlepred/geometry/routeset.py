@@ -85,10 +85,26 @@ class RouteSet:
         """A copy with some fields replaced (the set itself is immutable)."""
         return replace(self, **changes)
 
+    @property
+    def packed(self):
+        """All paths' vertices, arc lengths and headings end to end, and the (R + 1,) offsets
+        between them: what the one-call kernels of the route posterior read."""
+        cached = self.__dict__.get("_packed")
+        if cached is None:
+            cached = (np.ascontiguousarray(np.concatenate([p.xy for p in self.paths]), dtype=np.float64),
+                      np.ascontiguousarray(np.concatenate([p.s for p in self.paths]), dtype=np.float64),
+                      np.ascontiguousarray(np.concatenate([p.heading for p in self.paths]), dtype=np.float64),
+                      np.concatenate([[0], np.cumsum([len(p.s) for p in self.paths])]).astype(np.int64))
+            object.__setattr__(self, "_packed", cached)  # frozen dataclass: a cache, not state
+        return cached
+
     def project(self, xy):
         """s and d of points (..., 2) on every route: two arrays (R, ...)."""
-        out = [p.to_frenet(xy) for p in self.paths]
-        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+        from particlepred.geometry import _kernels
+
+        xy = np.asarray(xy, dtype=np.float64)
+        s, d = _kernels.project_all(*self.packed, np.ascontiguousarray(xy.reshape(-1, 2)))
+        return s.reshape((len(self.paths),) + xy.shape[:-1]), d.reshape((len(self.paths),) + xy.shape[:-1])
 
     def consistent(self, tracks_xy, max_d=CONSISTENT_D_M, margin=END_MARGIN_M):
         """Which routes each trajectory follows.

@@ -110,7 +110,7 @@ def choose_frames(scenes, routeset, routes="truth"):
     return rts, s0, probs
 
 
-def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None):
+def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True):
     """Features, prior and (if the future is in ``scenes``) targets for every window.
 
     Parameters
@@ -122,6 +122,9 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     routes : {"truth", "posterior"}
     n_future : int, optional
         Prediction steps; defaults to the future the scenes hold.
+    targets : bool
+        Also compute the training targets when the scenes hold the future (inference
+        does not need them).
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -129,7 +132,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     W = scenes.n_windows
     rts, s0, probs = choose_frames(scenes, routeset, routes)
     feats, prior_sd = [], np.zeros((W, 2, F, 2))
-    target = np.zeros((W, 2, F, 2)) if a["ego_xy"].shape[1] >= H + F else None
+    target = np.zeros((W, 2, F, 2)) if targets and a["ego_xy"].shape[1] >= H + F else None
     for j, role in enumerate(ROLES):
         xy, psi = a[f"{role}_xy"], a[f"{role}_psi"]
         now, psi0 = xy[:, H - 1], psi[:, H - 1]

@@ -57,9 +57,9 @@ class CVAEPredictor:
         x = torch.as_tensor(z, dtype=torch.float32)
         return x, torch.as_tensor(batch.surr, dtype=torch.float32), torch.as_tensor(batch.surr_mask)
 
-    def batch(self, scenes, routeset, routes="posterior"):
+    def batch(self, scenes, routeset, routes="posterior", targets=True):
         """Model inputs for ``scenes`` (see :func:`particlepred.learning.features.build_batch`)."""
-        return build_batch(scenes, routeset, self.kf, routes, self.n_future)
+        return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets)
 
     def sample(self, batch, routeset, n, generator):
         """``n`` joint futures per window.

@@ -158,12 +158,17 @@ class MPC:
         as the readable reference (``tests/test_planning.py`` checks they agree).
     solver : str
         cvxpy solver for the ``"cvxpy"`` backend.
+    tol : float
+        Stop when an accepted step lowers C by less than ``tol`` · max(1, |C|). On the 125
+        problems of ``benchmarks/bench_mpc.py`` 1e-5 ends within 3e-4 of a 40-iteration,
+        1e-10 reference (as 1e-7 does) in 4 iterations instead of 6.
     """
 
-    def __init__(self, cost_model, n_steps=5, dt=0.2, max_iter=8, backend="osqp", solver="OSQP"):
+    def __init__(self, cost_model, n_steps=5, dt=0.2, max_iter=8, backend="osqp", solver="OSQP", tol=1e-5):
         if backend not in ("osqp", "cvxpy"):
             raise ValueError(f"MPC backend must be 'osqp' or 'cvxpy', got {backend!r}")
         self.cm, self.F, self.dt, self.max_iter, self.backend = cost_model, n_steps, dt, max_iter, backend
+        self.tol = tol
         w = dict(zip(FEATURES, cost_model.theta / cost_model.scales))
         self.w = w
         self.weights = np.asarray(cost_model.theta / cost_model.scales, dtype=np.float64)
@@ -249,7 +254,7 @@ class MPC:
                 if c < best_c - 1e-9:
                     gain = best_c - c
                     best, best_c, best_g = cand, c, g
-                    if gain < 1e-7 * max(1.0, abs(c)):
+                    if gain < self.tol * max(1.0, abs(c)):
                         break
                 else:
                     delta *= 0.5

@@ -262,7 +262,7 @@ class PredictionFilter:
             opt1, surv1 = self._previous
             updated = self.ratio.update(self._kernel(obs, opt1[None]), self._kernel(obs, surv1))
         lap("ratio_update")
-        batch = self.predictor.batch(one, self.routeset, "posterior")
+        batch = self.predictor.batch(one, self.routeset, "posterior", targets=False)
         lap("features_and_route_posterior")
         out = self.predictor.sample(batch, self.routeset, self.n, self.torch_generator)
         lap("cvae_sample")
