@@ -191,6 +191,8 @@ def cmd_evaluate(args):
         )
     if args.irl and pred.n_future != 5:
         raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
+    if args.filter and not args.irl:
+        raise ParticlepredError("--filter needs the IRL cost: add --irl")
     rs = _load_routes(args)
     _check_entrance(rs, args.entrance)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
@@ -211,6 +213,14 @@ def cmd_evaluate(args):
         result["cost_check"] = planning["cost_check"]
         if args.cost_figure and planning["examples"]:
             save_figure(plot_cost_check(scenes, planning["examples"]), args.cost_figure)
+    if args.filter:
+        from particlepred.evaluation.filter_eval import evaluate_filter
+        from particlepred.planning.irl import CostModel
+
+        fe = evaluate_filter(pred, CostModel.load(args.irl), scenes, rs, n_particles=args.filter_particles, seed=args.seed,
+                             pair_stride=args.pair_stride)
+        result["methods"]["filter"], result["methods"]["filter_learned_only"] = fe["filter"], fe["learned"]
+        result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"]}
     if args.json:
         write_json(result, args.json)
     if args.card:
@@ -230,6 +240,11 @@ def cmd_evaluate(args):
         print(f"   mpc: RMSE at {horizon:g} s pred {m['mpc']['rmse']['pred'][-1]:.3f} m; collision-free {cc['optimum_collision_free']:.4f}, "
               f"C(opt) <= C(gt) {cc['optimum_cost_le_truth']:.4f}, C(gt) < C(colliding) {cc['truth_lt_colliding']}, "
               f"median solve {cc['median_solve_ms']:.1f} ms")
+    for name in ("filter", "filter_learned_only"):
+        if name in m:
+            f = m[name]
+            print(f"{name}: RMSE at {horizon:g} s pred {f['rmse']['pred'][-1]:.3f} m, expected ADE {f['expected_ade']:.3f} m, "
+                  f"minADE6 {f['min_ade']['pred']:.3f} m, collision rate {f['collision_rate']:.4f}, mean rho {f['rho_mean']:.3f}")
     print(f"{result['n_windows']} windows")
 
 
@@ -397,6 +412,9 @@ def build_parser():
     p.add_argument("--card", action="store_true", help="write these results into the model card")
     p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
     p.add_argument("--cost-figure", help="PNG comparing optimal, recorded and colliding futures with their costs")
+    p.add_argument("--filter", action="store_true", help="also stream the prediction filter along every pair (needs --irl)")
+    p.add_argument("--filter-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")

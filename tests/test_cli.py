@@ -114,6 +114,26 @@ def test_evaluate_json_contract(tmp_path):
     assert r["methods"]["kf_ca"]["min_ade"]["pred"] <= r["methods"]["kf_ca"]["rmse"]["pred"][-1]
 
 
+def test_evaluate_with_the_filter_streams_pairs_and_scores_both_parts(tmp_path):
+    from particlepred.resources import models_dir
+
+    js = tmp_path / "e.json"
+    rc = main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+               "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--filter", "--filter-particles", "100",
+               "--pair-stride", "6", "--n-samples", "10", "--json", str(js)])
+    assert rc == 0
+    r = json.loads(js.read_text())
+    n = r["filter_streams"]["n_windows"]
+    assert r["filter_streams"]["n_pairs"] == 4 and 4 <= n <= 249
+    for name in ("filter", "filter_learned_only"):
+        m = r["methods"][name]
+        assert len(m["rmse"]["pred"]) == 5 and 0 <= m["collision_rate"] <= 1
+        assert m["min_ade"]["pred"] <= m["expected_ade"] + 1e-12  # the best of 6 beats the average
+    assert r["methods"]["filter_learned_only"]["rho_mean"] == 0.0 and 0 < r["methods"]["filter"]["rho_mean"] < 1
+    assert main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model",
+                 str(models_dir() / "cvae-ft-1s"), "--filter"]) == 2  # needs --irl
+
+
 def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
     from particlepred.resources import models_dir
 

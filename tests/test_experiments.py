@@ -114,3 +114,14 @@ def test_ratio_sweep_and_corner_cases_json_contracts(tmp_path):
 def test_experiment_commands_refuse_a_3s_model(tmp_path, capsys):
     rc = main(["corner-cases", "--files", "034", "--model", str(models_dir() / "cvae-ft-3s")])
     assert rc == 2 and "1 s horizon" in capsys.readouterr().err
+
+
+def test_recorded_ego_sweep_scores_the_set_against_the_recorded_future(setup):
+    scenes, rs, pred, cost = setup
+    out = ratio_sweep(scenes, rs, pred, cost, r_grid=(0.0, 2.0), ego="recorded", n_particles=200, max_windows=3)
+    assert out["n_scenes"] == 3
+    for key in ("ade_mean_prediction_m", "expected_ade_m"):
+        assert len(out[key]) == 2 and all(0.0 < x < 5.0 for x in out[key])
+    # the set's mean ADE is at least the ADE of its mean (Jensen: the norm is convex)
+    assert all(e >= m - 1e-12 for e, m in zip(out["expected_ade_m"], out["ade_mean_prediction_m"]))
+    assert "ade_mean_prediction_m" not in ratio_sweep(scenes, rs, pred, cost, r_grid=(0.0,), n_particles=50, max_windows=1)

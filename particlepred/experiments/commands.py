@@ -29,16 +29,20 @@ def cmd_ratio_sweep(args):
     from particlepred.experiments.run import ratio_sweep
     from particlepred.viz import plot_ratio_sweep, save_figure
 
+    if args.stride and args.ego != "recorded":
+        raise ParticlepredError("--stride selects recorded windows: add --ego recorded")
     rs, scenes, pred, cost = _inputs(args)
     out = ratio_sweep(scenes, rs, pred, cost, ego=args.ego, n_particles=args.n_particles, seed=args.seed,
-                      max_windows=args.max_windows, weighting=args.weighting)
+                      max_windows=args.max_windows, stride=args.stride, weighting=args.weighting)
     if out["n_scenes"] == 0:
         raise ParticlepredError("no window qualifies for the sweep in these recordings (see corner_candidates)")
     out.update(scenario=args.scenario, files=sorted(scenes.meta["files"]), weighting=args.weighting)
     print(f"ratio sweep over {out['n_scenes']} scenes ({out['n_windows']} windows, ego {args.ego}); "
           f"pure learning {out['collision_rate_learned']:.3f}")
-    for r, c in zip(out["r"], out["collision_rate"]):
-        print(f"  r = {r:3.1f}  collision rate {c:.4f}")
+    for k, (r, c) in enumerate(zip(out["r"], out["collision_rate"])):
+        acc = (f"  ADE of the mean {out['ade_mean_prediction_m'][k]:.3f} m, expected ADE {out['expected_ade_m'][k]:.3f} m"
+               if "expected_ade_m" in out else "")
+        print(f"  r = {r:3.1f}  collision rate {c:.4f}{acc}")
     if args.json:
         write_json(out, args.json)
     if args.figure:
@@ -95,6 +99,8 @@ def add_parsers(sub, data_args, int_at_least):
             p.add_argument("--ego", choices=["constant-speed", "recorded"], default="constant-speed",
                            help="the corner-case ego at 4/6/7/8 m/s (default) or the recorded ego")
             p.add_argument("--max-windows", type=int_at_least(1), help="only the first (hardest) windows")
+            p.add_argument("--stride", type=int_at_least(1),
+                           help="with --ego recorded: every n-th window instead of the corner-case candidates")
         else:
             p.add_argument("--rank", type=int_at_least(0), default=0, help="which candidate scene (0: hardest)")
             p.add_argument("--one-scene", action="store_true", help="skip the summary over every candidate scene")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.experiments.corner import SPEEDS, constant_speed_ego, corner_candidates, feasibility
+from particlepred.experiments.corner import SPEEDS, CornerScene, constant_speed_ego, corner_candidates, feasibility
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
 
@@ -23,7 +23,7 @@ def _step(predictor, cost_model, routeset, scenes, w, plan, r, n, seed, **kw):
 
 
 def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="constant-speed", speeds=SPEEDS,
-                n_particles=1000, seed=0, max_windows=None, **filter_kw):
+                n_particles=1000, seed=0, max_windows=None, stride=None, **filter_kw):
     """Collision rate of the resampled set against fixed r, averaged over scenes.
 
     Parameters
@@ -35,18 +35,29 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
         the ego's recorded history and future as the plan.
     max_windows : int, optional
         Use only the first (hardest) windows.
+    stride : int, optional
+        With ``ego="recorded"``: every ``stride``-th window of ``scenes`` instead of the
+        corner-case candidates (the real traffic as recorded).
 
     Returns
     -------
     dict
         ``r``, ``collision_rate`` (mean over scenes, per r), ``n_scenes``, and
         ``collision_rate_learned``: the kept CVAE samples' own rate (the pure-learning rate,
-        one number: it does not depend on r).
+        one number: it does not depend on r). With ``ego="recorded"`` also, per r, against
+        the pred's recorded future: ``ade_mean_prediction_m`` (ADE of the resampled set's
+        mean) and ``expected_ade_m`` (the set's mean ADE), the accuracy that rationality costs.
     """
     if ego not in ("constant-speed", "recorded"):
         raise ValueError(f"ego must be 'constant-speed' or 'recorded', got {ego!r}")
-    cands = corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)[:max_windows]
-    rates, learned, where = [], [], []
+    if stride is not None and ego != "recorded":
+        raise ValueError("stride selects recorded windows: use it with ego='recorded'")
+    if stride is not None:
+        cands = [CornerScene(int(w), float(scenes.arrays["t_pred"][w]), float("nan"))
+                 for w in range(0, scenes.n_windows, int(stride))][:max_windows]
+    else:
+        cands = corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)[:max_windows]
+    rates, learned, where, ade, eade = [], [], [], [], []
     for c in cands:
         for v in speeds if ego == "constant-speed" else (None,):
             if v is None:
@@ -57,8 +68,16 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
             rates.append([s.collision_rate for s in steps])
             learned.append(steps[0].collision_rate_learned)
             where.append((int(c.window), v))
+            if v is None:  # the recorded pred future answers the recorded ego: score against it
+                gt = scenes.arrays["pred_xy"][c.window, scenes.n_hist:]
+                ade.append([float(np.hypot(*(s.pred_xy.mean(0) - gt).T).mean()) for s in steps])
+                eade.append([float(np.hypot(*(s.pred_xy - gt).transpose(2, 0, 1)).mean()) for s in steps])
     rates = np.array(rates).reshape(len(where), len(r_grid))
-    return {
+    extra = {}
+    if ade:
+        extra = {"ade_mean_prediction_m": [float(x) for x in np.mean(ade, 0)],
+                 "expected_ade_m": [float(x) for x in np.mean(eade, 0)]}
+    return {**extra,
         "r": [float(r) for r in r_grid],
         "collision_rate": [float(x) for x in rates.mean(0)] if len(where) else [],
         "n_scenes": len(where),

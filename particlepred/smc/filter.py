@@ -92,7 +92,10 @@ class PredictionFilter:
         Plan conditioning: ego end points within ``keep_tol_m`` of the plan's survive; fewer
         than ``min_survivors`` widens to the nearest ones (flagged).
     obs_sigma_m : float
-        Kernel width of the ρ likelihoods.
+        Kernel width of the ρ likelihoods, m. Chosen on the validation recordings: the log
+        evidence of the next observation per step rises from 0.50 at 0.3 m to 5.72 at 0.02 m,
+        and below 0.02 m ρ's course barely changes (mean 0.199 at 0.02, 0.194 at 0.002 m);
+        0.02 m leaves room for a tracker noisier than INTERACTION's smoothed positions.
     temperature : float
         T in the weights; 1 is the scale the max-ent IRL fit calibrated.
     weighting : {"tempered", "paper"}
@@ -116,7 +119,7 @@ class PredictionFilter:
     """
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
-                 seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=0.3, temperature=1.0,
+                 seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=0.02, temperature=1.0,
                  weighting="tempered"):
         if weighting not in ("tempered", "paper"):
             raise ValueError(f"weighting must be 'tempered' or 'paper', got {weighting!r}")
