@@ -268,3 +268,14 @@ def test_paper_weighting_is_exp_minus_cost_and_tempered_scales_it_by_rho(stream,
         np.testing.assert_array_equal(temp, [-rho * 1.0, -rho * 3.0, -np.inf, -rho * 0.5, -rho * 0.5])
     with pytest.raises(ValueError, match="weighting"):
         _filter(stream, ft_routes, weighting="uniform")
+
+
+def test_the_observation_covariance_widens_the_rho_kernel(stream, ft_routes):
+    f = _filter(stream, ft_routes, obs_sigma_m=0.02)
+    obs, centre = np.zeros(2), np.array([[0.1, 0.0]])
+    tight = f._kernel(obs, centre)
+    s2 = 0.02**2 + 0.05**2
+    wide = f._kernel(obs, centre, obs_cov=0.05**2 * np.eye(2))
+    assert wide == pytest.approx(np.exp(-0.5 * 0.01 / s2) / (2 * np.pi * s2), rel=1e-12)
+    assert tight == pytest.approx(np.exp(-0.5 * 0.01 / 0.02**2) / (2 * np.pi * 0.02**2), rel=1e-12)
+    assert wide > tight  # 5 sigma away without the tracker's covariance, under 2 with it

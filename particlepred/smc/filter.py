@@ -202,7 +202,11 @@ class PredictionFilter:
         if self._stepped is not None and abs(t_pred - self._stepped - DT) > 1e-6:
             self._previous = None  # a gap: the last step's prediction is not for this time
         self._stepped = t_pred
-        self.last = self.step(window, 0, ego_plan)
+        cov = self.buffer.tracks[self.pair[1]][-1].covariance
+        if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
+            self.flags.append(f"pred {self.pair[1]} at t={t_pred}: covariance is not a finite 2x2 matrix, ignored")
+            cov = None
+        self.last = self.step(window, 0, ego_plan, obs_cov=cov)
         return self.last
 
     def predict(self):
@@ -211,9 +215,16 @@ class PredictionFilter:
         the new observation's history), so this only reads it."""
         return None if self.last is None else self.last.pred_xy
 
-    def _kernel(self, obs, centres):
-        d2 = np.sum((centres - obs) ** 2, axis=-1)
-        return float(np.mean(np.exp(-0.5 * d2 / self.obs_sigma_m**2)) / (2 * np.pi * self.obs_sigma_m**2))
+    def _kernel(self, obs, centres, obs_cov=None):
+        """Mean Gaussian density of ``obs`` around ``centres``: covariance σ²I plus the
+        observation's own position covariance when the tracker gives one."""
+        S = self.obs_sigma_m**2 * np.eye(2)
+        if obs_cov is not None:
+            S = S + np.asarray(obs_cov, dtype=np.float64)
+        Si = np.linalg.inv(S)
+        r = centres - obs
+        m = np.einsum("ki,ij,kj->k", r, Si, r)
+        return float(np.mean(np.exp(-0.5 * m)) / (2 * np.pi * np.sqrt(np.linalg.det(S))))
 
     def _costs(self, s, d, p):
         """C of futures (K, F) in absolute arc length: :func:`~particlepred.planning.fastcost.
@@ -249,8 +260,12 @@ class PredictionFilter:
         ok = np.isfinite(c)
         return np.where(ok, -beta * np.where(ok, c, 0.0), -np.inf)
 
-    def step(self, scenes, w, ego_plan=None):
-        """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None."""
+    def step(self, scenes, w, ego_plan=None, obs_cov=None):
+        """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
+
+        ``obs_cov`` (2, 2), the pred's position covariance from its tracker, widens the ρ
+        likelihood kernels (:meth:`update` passes the Observation's own).
+        """
         tick = [time.perf_counter()]
 
         def lap(name):
@@ -263,7 +278,7 @@ class PredictionFilter:
         updated = False
         if self._previous is not None and np.isfinite(obs).all():
             opt1, surv1 = self._previous
-            updated = self.ratio.update(self._kernel(obs, opt1[None]), self._kernel(obs, surv1))
+            updated = self.ratio.update(self._kernel(obs, opt1[None], obs_cov), self._kernel(obs, surv1, obs_cov))
         lap("ratio_update")
         batch = self.predictor.batch(one, self.routeset, "posterior", targets=False)
         lap("features_and_route_posterior")
