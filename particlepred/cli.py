@@ -161,13 +161,23 @@ def cmd_train(args):
         va = va.take(~entrance_mask(va, rs, args.exclude_entrance))
     if tr.n_windows == 0 or va.n_windows == 0:
         raise ParticlepredError("no training or validation windows in the selected recordings")
+    if not (np.isfinite(args.tracker_noise) and args.tracker_noise >= 0):
+        raise ParticlepredError(f"--tracker-noise must be >= 0 metres, got {args.tracker_noise}")
+    if args.tracker_noise:
+        from particlepred.learning.augment import tracked_histories
+        from particlepred.scenes.dataset import SceneSet
+
+        # the clean windows plus one copy as a noisy tracker would deliver them, in both splits
+        rng = np.random.default_rng(args.seed)
+        tr = SceneSet.concat([tr, tracked_histories(tr, args.tracker_noise, rng)])
+        va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta)
     pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
     pred.meta.update(
         scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or
         f"{args.scenario}.npz", train_files=[os.path.basename(f)[:-4] for f in files],
         val_files=[os.path.basename(f)[:-4] for f in val], n_train_windows=tr.n_windows,
-        n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance,
+        n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance, tracker_noise_m=args.tracker_noise,
         command="particlepred " + " ".join(args.argv),
     )
     pred.save(args.out)
@@ -200,8 +210,16 @@ def cmd_evaluate(args):
     scenes = _scenes_for(files, rs, pred.n_future)
     if args.entrance is not None:
         scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
+    if args.tracker_noise:
+        from particlepred.learning.augment import tracked_histories
+
+        if not (np.isfinite(args.tracker_noise) and args.tracker_noise > 0):
+            raise ParticlepredError(f"--tracker-noise must be > 0 metres, got {args.tracker_noise}")
+        # histories as a KF tracker on noisy positions delivers them; the futures stay recorded
+        scenes = tracked_histories(scenes, args.tracker_noise, np.random.default_rng(args.seed), exact=True)
     result, samples = evaluate(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
-    result.update(scenario=args.scenario, files=scenes.meta["files"], model=str(args.model), entrance=args.entrance)
+    result.update(scenario=args.scenario, files=scenes.meta["files"], model=str(args.model), entrance=args.entrance,
+                  tracker_noise_m=args.tracker_noise)
     if args.irl:
         from particlepred.evaluation.planning_eval import evaluate_mpc
         from particlepred.planning.irl import CostModel
@@ -388,6 +406,8 @@ def build_parser():
     p.add_argument("--epochs", type=_int_at_least(1), default=400)
     p.add_argument("--beta", type=float, default=0.1, help="KL weight")
     p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
+    p.add_argument("--tracker-noise", type=float, default=0.0,
+                   help="also train on the windows as a KF tracker on positions with up to this noise (m) delivers them")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -413,6 +433,8 @@ def build_parser():
     p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
     p.add_argument("--cost-figure", help="PNG comparing optimal, recorded and colliding futures with their costs")
     p.add_argument("--filter", action="store_true", help="also stream the prediction filter along every pair (needs --irl)")
+    p.add_argument("--tracker-noise", type=float, default=0.0,
+                   help="score on histories as a KF tracker on positions with this noise (m) delivers them")
     p.add_argument("--filter-particles", type=_int_at_least(10), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
     p.set_defaults(func=cmd_evaluate)

@@ -25,3 +25,23 @@ def models_dir():
 def routeset_path(scenario):
     """Default route set of a scenario: ``models/refpaths/<scenario>.npz``."""
     return models_dir() / "refpaths" / f"{scenario}.npz"
+
+
+def embedded_scenes(recording="vehicle_tracks_033", scenario="DR_USA_Roundabout_FT"):
+    """The shipped route set and the interactive windows of one embedded recording.
+
+    Returns
+    -------
+    (RouteSet, SceneSet)
+
+    Examples
+    --------
+    >>> rs, scenes = embedded_scenes()
+    >>> len(rs), scenes.n_windows
+    (42, 249)
+    """
+    from particlepred.geometry.routeset import RouteSet
+    from particlepred.scenes.build import build_scenes
+
+    rs = RouteSet.load(routeset_path(scenario))
+    return rs, build_scenes([str(data_dir() / "recorded_trackfiles" / scenario / f"{recording}.csv")], rs)

@@ -183,3 +183,13 @@ def test_stream_json_contract(tmp_path):
         lo, hi = s["rho_ci90"]
         assert 0 <= lo <= s["rho_mean"] <= hi <= 1 and s["r"] >= 0 and s["ess"] > 0
     assert [s["t"] for s in steps] == sorted(s["t"] for s in steps)
+
+
+def test_train_with_tracker_noise_and_its_bad_value(tmp_path):
+    out = tmp_path / "m"
+    rc = main(["train", "--data-dir", str(data_dir()), "--files", "033,034", "--out", str(out), "--epochs", "2",
+               "--no-surr", "--tracker-noise", "0.1", "--quiet"])
+    assert rc == 0 and json.loads((out / "config.json").read_text())["tracker_noise_m"] == 0.1
+    assert "tracker noise" in (out / "README.md").read_text()
+    assert main(["train", "--data-dir", str(data_dir()), "--files", "033,034", "--out", str(out), "--epochs", "2",
+                 "--tracker-noise", "-1"]) == 2

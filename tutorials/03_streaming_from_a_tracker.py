@@ -87,8 +87,8 @@ def truth(t_ms, tid):
 pair_times = sorted(t for t, rs in rows.items() if {EGO, PRED} <= {int(r["track_id"]) for r in rs})
 
 
-def stream(noise, seed=0):
-    f = PredictionFilter(cvae, cost, routes, n_particles=500, seed=seed).track(EGO, PRED)
+def stream(model, noise, seed=0):
+    f = PredictionFilter(model, cost, routes, n_particles=500, seed=seed).track(EGO, PRED)
     rec = Recorder(["rho_mean", "rho_ci90", "n_s", "n_opt", "ess", "collision_rate", "mean_prediction"])
     trackers, rng, err = {}, np.random.default_rng(seed), []
     for t_ms in range(pair_times[0] - 2000, pair_times[-1] - 200, 200):  # tracks start before the pair exists
@@ -99,19 +99,21 @@ def stream(noise, seed=0):
     return rec, np.array(err), f
 
 
-for noise in (0.0, 0.1):
-    rec, err, f = stream(noise)
+tracked = CVAEPredictor.load(models_dir() / "cvae-ft-1s-tracked")  # trained with tracker noise too
+for name, model, noise in (("cvae-ft-1s", cvae, 0.0), ("cvae-ft-1s", cvae, 0.1), ("cvae-ft-1s-tracked", tracked, 0.1)):
+    rec, err, f = stream(model, noise)
     table = rec.to_pandas()
     assert len(table) > 5 and np.isfinite(rec.to_numpy()["mean_prediction"]).all()
-    print(f"position noise {noise:.2f} m: {len(table)} steps, 0.2 s error of the mean: median {np.median(err):.3f} m; "
-          f"rho {table.rho_mean.iloc[0]:.2f} -> {table.rho_mean.iloc[-1]:.2f}; flags: {len(f.flags)}")
+    print(f"{name}, position noise {noise:.2f} m: {len(table)} steps, 0.2 s error of the mean: median "
+          f"{np.median(err):.3f} m; rho {table.rho_mean.iloc[0]:.2f} -> {table.rho_mean.iloc[-1]:.2f}")
 print(table[["t", "rho_mean", "n_s", "n_opt", "ess"]].head(6).round(3).to_string(index=False))
 
 # %% [markdown]
 # On the recording's own (smoothed) positions the learned samples explain each new position
-# to millimetres and ρ falls. With 10 cm of tracker noise the CVAE, trained on smoothed tracks,
-# misses by decimetres and ρ climbs towards the MPC optimum: the model needs noise-augmented
-# training before it meets a noisy tracker (see the README's known limits).
+# to millimetres and ρ falls. With 10 cm of tracker noise `cvae-ft-1s`, trained on smoothed
+# tracks, misses by decimetres and ρ climbs towards the MPC optimum. `cvae-ft-1s-tracked` was
+# also trained on windows sent through such a tracker (`particlepred train ... --tracker-noise
+# 0.15`): use it behind a real tracker. It pays for that on clean tracks (see the README).
 
 # %% [markdown]
 # ## The corner cases (paper Sec. IV-B-3)

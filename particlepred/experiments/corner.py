@@ -39,11 +39,8 @@ def constant_speed_ego(scenes, w, speed, routeset):
     Examples
     --------
     >>> import numpy as np
-    >>> from particlepred.geometry.routeset import RouteSet
-    >>> from particlepred.resources import data_dir, routeset_path
-    >>> from particlepred.scenes.build import build_scenes
-    >>> rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
-    >>> sc = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs)
+    >>> from particlepred.resources import embedded_scenes
+    >>> rs, sc = embedded_scenes()
     >>> one, plan = constant_speed_ego(sc, 0, 6.0, rs)
     >>> step = np.hypot(*np.diff(one.arrays["ego_xy"][0], axis=0).T)
     >>> bool(np.allclose(step, 6.0 * 0.2, atol=0.05)), plan.shape

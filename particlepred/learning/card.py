@@ -43,6 +43,9 @@ def write_card(folder, predictor, result=None, eval_command=None):
         f"- training recordings: {', '.join(meta.get('train_files', []))} ({meta.get('n_train_windows')} windows)",
         f"- validation recordings (early stopping): {', '.join(meta.get('val_files', []))} ({meta.get('n_val_windows')} windows)",
         f"- left-out entrance: {meta.get('exclude_entrance')}",
+        *([f"- tracker noise: each split also holds a copy of its windows whose histories went through a filterpy "
+           f"KF on positions with up to {meta['tracker_noise_m']:g} m of noise (`particlepred/learning/augment.py`)"]
+          if meta.get("tracker_noise_m") else []),
         "- split by recording file, never by window; the test recordings were never used for fitting or choices.",
         "",
         "## Model and training",

@@ -87,6 +87,14 @@ class SceneSet:
         """A new set with the windows selected by ``index`` (bool mask or integers)."""
         return SceneSet({k: v[index] for k, v in self.arrays.items()}, self.meta)
 
+    @classmethod
+    def concat(cls, sets):
+        """The windows of several sets of the same recordings and meta, one after another."""
+        sets = list(sets)
+        if any(s.meta["files"] != sets[0].meta["files"] for s in sets):
+            raise ValueError("concat: the sets come from different recordings")
+        return cls({k: np.concatenate([s.arrays[k] for s in sets]) for k in sets[0].arrays}, sets[0].meta)
+
     def subset_files(self, names):
         """The windows of the recordings called ``names`` (a split by recording file)."""
         files = self.meta["files"]

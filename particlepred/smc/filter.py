@@ -104,13 +104,10 @@ class PredictionFilter:
     Examples
     --------
     >>> import numpy as np
-    >>> from particlepred.geometry.routeset import RouteSet
     >>> from particlepred.learning.predictor import CVAEPredictor
     >>> from particlepred.planning.irl import CostModel
-    >>> from particlepred.resources import data_dir, models_dir, routeset_path
-    >>> from particlepred.scenes.build import build_scenes
-    >>> rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
-    >>> sc = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs)
+    >>> from particlepred.resources import embedded_scenes, models_dir
+    >>> rs, sc = embedded_scenes()
     >>> f = PredictionFilter(CVAEPredictor.load(models_dir() / "cvae-ft-1s"),
     ...                      CostModel.load(models_dir() / "irl-ft" / "cost.json"), rs, n_particles=200, seed=0)
     >>> res = f.step(sc, 0, ego_plan=sc.ego_xy[0, sc.n_hist:])
