@@ -203,6 +203,8 @@ def cmd_evaluate(args):
         raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
     if args.filter and not args.irl:
         raise ParticlepredError("--filter needs the IRL cost: add --irl")
+    if args.card and args.tracker_noise:
+        raise ParticlepredError("--card records the model's clean-track metrics: drop --tracker-noise")
     rs = _load_routes(args)
     _check_entrance(rs, args.entrance)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
@@ -236,9 +238,10 @@ def cmd_evaluate(args):
         from particlepred.planning.irl import CostModel
 
         fe = evaluate_filter(pred, CostModel.load(args.irl), scenes, rs, n_particles=args.filter_particles, seed=args.seed,
-                             pair_stride=args.pair_stride)
+                             pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma)
         result["methods"]["filter"], result["methods"]["filter_learned_only"] = fe["filter"], fe["learned"]
-        result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"]}
+        result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"], "obs_sigma_m": args.obs_sigma,
+                                    "log_evidence_per_step": fe["log_evidence_per_step"]}
     if args.json:
         write_json(result, args.json)
     if args.card:
@@ -437,6 +440,8 @@ def build_parser():
                    help="score on histories as a KF tracker on positions with this noise (m) delivers them")
     p.add_argument("--filter-particles", type=_int_at_least(10), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
+    p.add_argument("--obs-sigma", type=float, default=0.02,
+                   help="with --filter: the rho likelihood kernel width, m (the JSON reports its log evidence)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")

@@ -42,3 +42,31 @@ def test_concat_keeps_every_window_and_refuses_other_recordings(scenes):
     other = SceneSet(scenes.arrays, {**scenes.meta, "files": ["elsewhere"]})
     with pytest.raises(ValueError, match="different recordings"):
         SceneSet.concat([scenes, other])
+
+
+def test_tracker_errors_match_its_steady_state_covariance(scenes):
+    from particlepred.learning.augment import _steady_state
+
+    H = scenes.n_hist
+    t = tracked_histories(scenes, 0.1, np.random.default_rng(1), exact=True)
+    _, _, P = _steady_state(0.1)
+    e = (t.pred_xy[:, :H] - scenes.pred_xy[:, :H]).reshape(-1)
+    ev = (t.pred_v[:, :H] - scenes.pred_v[:, :H]).reshape(-1)
+    # model mismatch (real motion is not white-noise acceleration) may add a little
+    assert 0.7 < e.std() / np.sqrt(P[0, 0]) < 1.5 and 0.7 < ev.std() / np.sqrt(P[1, 1]) < 1.5
+    moving = np.hypot(*scenes.pred_v[:, H - 1].T) > 2.0
+    dpsi = np.angle(np.exp(1j * (t.pred_psi[moving, H - 1] - scenes.pred_psi[moving, H - 1])))
+    assert 0 < np.abs(dpsi).mean() < 0.3  # the heading now comes from the tracker's velocity
+
+
+def test_a_vehicle_that_appears_inside_the_window_is_tracked_from_then_on():
+    from particlepred.learning.augment import _track
+
+    T = 6
+    xy = np.stack([np.arange(T) * 1.0, np.zeros(T)], -1)[None].repeat(2, 0)
+    xy[1, :2] = np.nan  # the second vehicle appears at step 2
+    v = np.zeros((2, T, 2))
+    v[..., 0] = 5.0
+    out, vel = _track(xy, v, np.array([0.05, 0.05]), np.random.default_rng(0))
+    assert np.isfinite(out[0]).all() and np.isnan(out[1, :2]).all() and np.isfinite(out[1, 2:]).all()
+    assert np.abs(out[1, 2:] - xy[1, 2:]).max() < 0.5

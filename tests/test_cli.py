@@ -5,6 +5,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from particlepred.cli import main
@@ -130,6 +131,7 @@ def test_evaluate_with_the_filter_streams_pairs_and_scores_both_parts(tmp_path):
         assert len(m["rmse"]["pred"]) == 5 and 0 <= m["collision_rate"] <= 1
         assert m["min_ade"]["pred"] <= m["expected_ade"] + 1e-12  # the best of 6 beats the average
     assert r["methods"]["filter_learned_only"]["rho_mean"] == 0.0 and 0 < r["methods"]["filter"]["rho_mean"] < 1
+    assert np.isfinite(r["filter_streams"]["log_evidence_per_step"])
     assert main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model",
                  str(models_dir() / "cvae-ft-1s"), "--filter"]) == 2  # needs --irl
 
@@ -183,6 +185,20 @@ def test_stream_json_contract(tmp_path):
         lo, hi = s["rho_ci90"]
         assert 0 <= lo <= s["rho_mean"] <= hi <= 1 and s["r"] >= 0 and s["ess"] > 0
     assert [s["t"] for s in steps] == sorted(s["t"] for s in steps)
+
+
+def test_evaluate_under_tracker_noise_and_its_refusals(tmp_path):
+    from particlepred.resources import models_dir
+
+    js = tmp_path / "e.json"
+    base = ["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+            "--n-samples", "10"]
+    assert main(base + ["--tracker-noise", "0.1", "--json", str(js)]) == 0
+    r = json.loads(js.read_text())
+    assert r["tracker_noise_m"] == 0.1 and r["n_windows"] == 249
+    assert r["methods"]["kf_ca"]["rmse"]["pred"][-1] > 1.0  # the clean-tuned KF breaks under 10 cm of noise
+    assert main(base + ["--tracker-noise", "-0.1"]) == 2
+    assert main(base + ["--tracker-noise", "0.1", "--card"]) == 2
 
 
 def test_train_with_tracker_noise_and_its_bad_value(tmp_path):

@@ -68,8 +68,10 @@ def observe(t_ms, trackers, noise, rng):
         else:
             trackers[tid].predict()
             trackers[tid].update(xy)
+        # the heading from the tracker's velocity, the recorded one while nearly standing
+        moving = np.hypot(*trackers[tid].x[[1, 4]].ravel()) > 0.5
         z.append(from_filterpy_ca(trackers[tid], t_ms / 1000.0, tid, float(row["length"]), float(row["width"]),
-                                  heading=float(row["psi_rad"])))
+                                  heading=None if moving else float(row["psi_rad"])))
     return z
 
 
@@ -100,20 +102,24 @@ def stream(model, noise, seed=0):
 
 
 tracked = CVAEPredictor.load(models_dir() / "cvae-ft-1s-tracked")  # trained with tracker noise too
+errors = {}
 for name, model, noise in (("cvae-ft-1s", cvae, 0.0), ("cvae-ft-1s", cvae, 0.1), ("cvae-ft-1s-tracked", tracked, 0.1)):
     rec, err, f = stream(model, noise)
+    errors[name, noise] = np.median(err)
     table = rec.to_pandas()
     assert len(table) > 5 and np.isfinite(rec.to_numpy()["mean_prediction"]).all()
     print(f"{name}, position noise {noise:.2f} m: {len(table)} steps, 0.2 s error of the mean: median "
           f"{np.median(err):.3f} m; rho {table.rho_mean.iloc[0]:.2f} -> {table.rho_mean.iloc[-1]:.2f}")
 print(table[["t", "rho_mean", "n_s", "n_opt", "ess"]].head(6).round(3).to_string(index=False))
+assert errors["cvae-ft-1s", 0.0] < 0.05 and errors["cvae-ft-1s-tracked", 0.1] < errors["cvae-ft-1s", 0.1]
 
 # %% [markdown]
 # On the recording's own (smoothed) positions the learned samples explain each new position
 # to millimetres and ρ falls. With 10 cm of tracker noise `cvae-ft-1s`, trained on smoothed
 # tracks, misses by decimetres and ρ climbs towards the MPC optimum. `cvae-ft-1s-tracked` was
 # also trained on windows sent through such a tracker (`particlepred train ... --tracker-noise
-# 0.15`): use it behind a real tracker. It pays for that on clean tracks (see the README).
+# 0.15`): its miss is about the tracker's own error, and ρ falls as on clean tracks. Use it behind
+# a real tracker; on the dataset's smooth tracks it is nearly as good (see the README).
 
 # %% [markdown]
 # ## The corner cases (paper Sec. IV-B-3)

@@ -21,45 +21,59 @@ DT = 0.2
 ACCEL_VAR = 2.0  # (m/s²)² white-noise acceleration of the tracker's motion model
 
 
-def _gains(sigma, n):
-    """Transition matrix (3, 3) and the n - 1 Kalman gains (3,) of one axis: they depend on the
-    noise level only, so every window with that level shares them."""
+def _steady_state(sigma, n_settle=200):
+    """Transition matrix (3, 3), steady-state gain (3,) and covariance (3, 3) of one axis of
+    the tracker at noise level ``sigma``: a tracker that has run for a while, as it has by the
+    time a window starts."""
     kf = KalmanFilter(dim_x=3, dim_z=1)
     kf.F = np.array([[1.0, DT, 0.5 * DT * DT], [0.0, 1.0, DT], [0.0, 0.0, 1.0]])
     kf.H = np.array([[1.0, 0.0, 0.0]])
     kf.R = np.array([[sigma**2]])
     kf.Q = Q_discrete_white_noise(3, dt=DT, var=ACCEL_VAR)
     kf.P = np.diag([sigma**2, 1.0, 4.0])
-    gains = []
-    for _ in range(n - 1):
+    for _ in range(n_settle):
         kf.predict()
         kf.update(np.zeros(1))
-        gains.append(kf.K[:, 0].copy())
-    return kf.F, gains
+    return kf.F.copy(), kf.K[:, 0].copy(), kf.P.copy()
 
 
 def _track(xy, v, sigma, rng):
-    """Filter noisy copies of positions (W, T, 2) with level sigma (W,), starting from the
-    velocities ``v`` (W, T, 2) at the first step; returns positions and velocities (W, T, 2) as
-    the tracker reports them (level 0: unchanged). NaN rows (absent vehicles) stay NaN."""
+    """Tracker outputs for positions (W, T, 2) at noise level sigma (W,).
+
+    Each row's tracker starts, at its first finite point, from the truth plus an error drawn
+    from the steady-state covariance (its velocity too), then filters noisy measurements with
+    the steady-state gain; ``v`` (W, T, 2) gives the true starting velocity. Where a position
+    is NaN (the vehicle is absent) the output is NaN. Level 0 returns ``xy`` and ``v``.
+    """
     W, T, _ = xy.shape
     out_xy, out_v = np.full(xy.shape, np.nan), np.full(xy.shape, np.nan)
     for level in np.unique(sigma):
-        m = sigma == level
+        rows = np.flatnonzero(sigma == level)
         if level <= 0:
-            out_xy[m], out_v[m] = xy[m], v[m]
+            out_xy[rows], out_v[rows] = xy[rows], v[rows]
             continue
-        Fm, gains = _gains(float(level), T)
-        z = xy[m] + rng.normal(0.0, level, xy[m].shape)
-        x = np.stack([z[:, 0], v[m][:, 0], np.zeros_like(z[:, 0])], 1)  # (w, 3, 2): p, v, a per axis
-        hist_xy, hist_v = [x[:, 0]], [x[:, 1]]
-        for k in range(1, T):
+        Fm, K, P = _steady_state(float(level))
+        L = np.linalg.cholesky(P + 1e-12 * np.eye(3))
+        z = xy[rows] + rng.normal(0.0, level, xy[rows].shape)
+        x = np.full((len(rows), 3, 2), np.nan)  # p, v, a per axis
+        for k in range(T):
             x = np.einsum("ij,wjc->wic", Fm, x)
-            x = x + gains[k - 1][None, :, None] * (z[:, k] - x[:, 0])[:, None, :]
-            hist_xy.append(x[:, 0])
-            hist_v.append(x[:, 1])
-        out_xy[m], out_v[m] = np.stack(hist_xy, 1), np.stack(hist_v, 1)
+            seen = np.isfinite(z[:, k]).all(-1)
+            start = seen & ~np.isfinite(x[:, 0]).all(-1)
+            if start.any():
+                truth = np.stack([xy[rows][start, k], np.nan_to_num(v[rows][start, k]), np.zeros((start.sum(), 2))], 1)
+                x[start] = truth + np.einsum("ij,wjc->wic", L, rng.standard_normal((start.sum(), 3, 2)))
+            upd = seen & ~start
+            x[upd] = x[upd] + K[None, :, None] * (z[upd, k] - x[upd, 0])[:, None, :]
+            x[~seen] = np.nan  # absent: the tracker has lost it
+            out_xy[rows, k], out_v[rows, k] = x[:, 0], x[:, 1]
     return out_xy, out_v
+
+
+def _heading(v, psi, moving=0.5):
+    """Heading a tracker reports: its velocity's direction, the recorded one below ``moving`` m/s."""
+    speed = np.hypot(v[..., 0], v[..., 1])
+    return np.where(speed > moving, np.arctan2(v[..., 1], v[..., 0]), psi)
 
 
 def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
@@ -96,12 +110,16 @@ def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
         sigma = rng.choice(grid, W)
         xy, v = _track(a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H], sigma, rng)
         a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H] = xy, v
+        a[f"{role}_psi"][:, :H] = np.where(sigma[:, None] > 0, _heading(v, a[f"{role}_psi"][:, :H]), a[f"{role}_psi"][:, :H])
     S = a["surr_xy"]
     if S.size:
         K = S.shape[1]
         flat = S[:, :, :H].reshape(W * K, H, 2)
         # the surrounding vehicles' velocities from their points (no recorded v is kept)
         v = np.nan_to_num(np.gradient(flat, DT, axis=1))
-        sxy, _ = _track(flat, v, rng.choice(grid, W * K), rng)
+        sig = rng.choice(grid, W * K)
+        sxy, sv = _track(flat, v, sig, rng)
         a["surr_xy"][:, :, :H] = sxy.reshape(W, K, H, 2)
+        psi = a["surr_psi"][:, :, :H].reshape(W * K, H)
+        a["surr_psi"][:, :, :H] = np.where(sig[:, None] > 0, _heading(sv, psi), psi).reshape(W, K, H)
     return SceneSet(a, scenes.meta)
