@@ -209,3 +209,19 @@ def test_train_with_tracker_noise_and_its_bad_value(tmp_path):
     assert "tracker noise" in (out / "README.md").read_text()
     assert main(["train", "--data-dir", str(data_dir()), "--files", "033,034", "--out", str(out), "--epochs", "2",
                  "--tracker-noise", "-1"]) == 2
+
+
+def test_stream_options_change_how_rho_moves(tmp_path):
+    from particlepred.resources import models_dir
+
+    base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+            "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--n-particles", "100"]
+    finals = {}
+    for sigma in ("0.02", "0.3"):
+        js = tmp_path / f"s{sigma}.json"
+        assert main(base + ["--obs-sigma", sigma, "--json", str(js)]) == 0
+        out = json.loads(js.read_text())
+        assert out["obs_sigma_m"] == float(sigma) and out["weighting"] == "tempered"
+        finals[sigma] = out["steps"][-1]["rho_mean"]
+    assert finals["0.02"] < finals["0.3"] < 0.5  # the narrow kernel tells the models apart faster
+    assert main(base + ["--forgetting", "1.5"]) == 2

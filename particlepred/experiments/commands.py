@@ -10,7 +10,7 @@ from particlepred.resources import data_dir, models_dir
 
 def _inputs(args):
     """Route set, scene windows, predictor and cost from the common arguments."""
-    from particlepred.cli import _load_routes, _scenes_for
+    from particlepred.cli.common import _load_routes, _scenes_for
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
@@ -25,7 +25,7 @@ def _inputs(args):
 
 
 def cmd_ratio_sweep(args):
-    from particlepred.cli import write_json
+    from particlepred.cli.common import write_json
     from particlepred.experiments.run import ratio_sweep
     from particlepred.viz import plot_ratio_sweep, save_figure
 
@@ -50,7 +50,7 @@ def cmd_ratio_sweep(args):
 
 
 def cmd_corner_cases(args):
-    from particlepred.cli import write_json
+    from particlepred.cli.common import write_json
     from particlepred.experiments.run import corner_cases
     from particlepred.viz import plot_corner_cases, save_figure
 

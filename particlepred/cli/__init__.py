@@ -1,0 +1,131 @@
+"""The ``particlepred`` console command, one module per group of subcommands (``data``,
+``models``, ``filtering``; the paper's experiments live in :mod:`particlepred.experiments`).
+
+Every user error (a bad file, a missing map, a malformed ``--files``) ends as one line on
+stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from particlepred.cli.common import _data_args, _int_at_least
+from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
+from particlepred.cli.filtering import cmd_stream
+from particlepred.cli.models import cmd_evaluate, cmd_fit_irl, cmd_train
+from particlepred.errors import ParticlepredError
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="particlepred",
+        description="Probabilistic trajectory prediction: a particle filter over learned and rational futures.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("refpaths", help="build and refine the reference paths of a roundabout")
+    _data_args(p)
+    p.add_argument("--out", required=True, help="route set file (.npz)")
+    p.add_argument("--json", help="write a JSON report here")
+    p.set_defaults(func=cmd_refpaths)
+
+    p = sub.add_parser("scenes", help="extract interactive (ego, pred) windows")
+    _data_args(p)
+    p.add_argument("--out", required=True, help="scene file (.npz)")
+    p.add_argument("--json", help="write the JSON summary here")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--future-s", type=float, default=1.0, choices=[1.0, 3.0], help="future horizon, s")
+    p.set_defaults(func=cmd_scenes)
+
+    p = sub.add_parser("train", help="train the CVAE")
+    _data_args(p, files_required=True)
+    p.add_argument("--out", required=True, help="model folder, e.g. models/cvae-ft-1s")
+    p.add_argument("--val-files", help="validation recordings (default: the last 1/8 of --files)")
+    p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--exclude-entrance", type=int, help="leave out windows whose ego enters from this lanelet")
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--epochs", type=_int_at_least(1), default=400)
+    p.add_argument("--beta", type=float, default=0.1, help="KL weight")
+    p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
+    p.add_argument("--tracker-noise", type=float, default=0.0,
+                   help="also train on the windows as a KF tracker on positions with up to this noise (m) delivers them")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("fit-irl", help="fit the IRL cost (Laplace max-ent IRL) on the pred vehicles")
+    _data_args(p, files_required=True)
+    p.add_argument("--out", required=True, help="cost file (.json), e.g. models/irl-ft/cost.json")
+    p.add_argument("--json", help="write the fit report here")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--stride", type=_int_at_least(1), default=3, help="use every n-th window (they overlap)")
+    p.set_defaults(func=cmd_fit_irl)
+
+    p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
+    _data_args(p)
+    p.add_argument("--model", required=True, help="model folder")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s (default 1)")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--entrance", type=int, help="only windows whose ego enters from this lanelet")
+    p.add_argument("--n-samples", type=_int_at_least(6), default=100, help="CVAE samples (>= 6: minADE uses 6)")
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--figure", help="PNG of a few windows with their samples")
+    p.add_argument("--card", action="store_true", help="write these results into the model card")
+    p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
+    p.add_argument("--cost-figure", help="PNG comparing optimal, recorded and colliding futures with their costs")
+    p.add_argument("--filter", action="store_true", help="also stream the prediction filter along every pair (needs --irl)")
+    p.add_argument("--tracker-noise", type=float, default=0.0,
+                   help="score on histories as a KF tracker on positions with this noise (m) delivers them")
+    p.add_argument("--filter-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
+    p.add_argument("--obs-sigma", type=float, default=0.02,
+                   help="with --filter: the rho likelihood kernel width, m (the JSON reports its log evidence)")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")
+    _data_args(p, files_required=True)
+    p.add_argument("--model", required=True, help="1 s CVAE model folder")
+    p.add_argument("--irl", required=True, help="IRL cost file")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--pair", help="EGO,PRED track ids (default: the longest stream of the first recording)")
+    p.add_argument("--n-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--json", help="per-step history")
+    p.add_argument("--figure", help="PNG of the rho posterior along the stream")
+    p.add_argument("--forgetting", type=float, default=0.02, help="rho posterior forgetting rate per step, in [0, 1)")
+    p.add_argument("--obs-sigma", type=float, default=0.02, help="rho likelihood kernel width, m")
+    p.add_argument("--weighting", choices=["tempered", "paper"], default="tempered",
+                   help="particle weights exp(-rho C) (default) or the paper's exp(-C)")
+    p.set_defaults(func=cmd_stream)
+
+    from particlepred.experiments.commands import add_parsers
+
+    add_parsers(sub, _data_args, _int_at_least)
+
+    p = sub.add_parser("demo", help="run on the embedded recordings and write figures")
+    _data_args(p, required=False)
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--future-s", type=float, default=1.0, choices=[1.0, 3.0])
+    p.add_argument("--out-dir", default="particlepred-demo", help="where figures and JSON go")
+    p.add_argument("--model", help="1 s CVAE model folder (default: models/cvae-ft-1s)")
+    p.add_argument("--irl", help="IRL cost file (default: models/irl-ft/cost.json)")
+    p.add_argument("--json", help="also write the filter's per-step history here")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    try:
+        args.func(args)
+    except (ParticlepredError, OSError) as exc:
+        print(f"particlepred {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

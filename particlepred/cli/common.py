@@ -1,0 +1,67 @@
+"""Helpers shared by the subcommands: arguments, route sets, scene windows, atomic JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+from particlepred._atomic import atomic_path
+from particlepred.errors import ParticlepredError
+
+
+def write_json(obj, path):
+    """Write JSON atomically (temp file, then rename)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=2)
+            fh.write("\n")
+
+
+def _load_routes(args):
+    from particlepred.geometry.routeset import RouteSet
+    from particlepred.resources import routeset_path
+
+    path = args.routes or routeset_path(args.scenario)
+    if not os.path.exists(path):
+        raise ParticlepredError(
+            f"{path}: no route set for scenario {args.scenario!r}; build one with "
+            f"`particlepred refpaths --scenario {args.scenario} ...` or pass --routes"
+        )
+    rs = RouteSet.load(path)
+    if rs.scenario != args.scenario:
+        raise ParticlepredError(f"{path}: route set is for {rs.scenario!r}, not {args.scenario!r}")
+    return rs
+
+
+def _scenes_for(files, routes, n_future):
+    from particlepred.scenes.build import build_scenes
+    from particlepred.scenes.selection import Criteria
+
+    return build_scenes(files, routes, Criteria(n_future=n_future))
+
+
+def _int_at_least(low):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _check_entrance(rs, entrance):
+    entries = sorted({int(p.lanelets[0]) for p in rs.paths})
+    if entrance is not None and int(entrance) not in entries:
+        raise ParticlepredError(f"{entrance} is not an entrance of {rs.scenario}; entrances: {entries}")
+
+
+def _data_args(p, required=True, files_required=False):
+    p.add_argument("--data-dir", required=required, help="dataset root with maps/ and recorded_trackfiles/")
+    p.add_argument("--scenario", default="DR_USA_Roundabout_FT", help="for example DR_USA_Roundabout_FT")
+    p.add_argument("--files", default=None, required=files_required,
+                   help="recordings, e.g. 000-029 or 036,040" + ("" if files_required else " (default: all)"))

@@ -1,0 +1,167 @@
+"""``train``, ``evaluate`` and ``fit-irl``: the learned and the planning models."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from particlepred.cli.common import _check_entrance, _load_routes, _scenes_for, write_json
+from particlepred.errors import ParticlepredError
+
+
+def cmd_train(args):
+    from particlepred.evaluation.evaluate import entrance_mask
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.card import write_card
+    from particlepred.learning.train import TrainConfig, train_cvae
+
+    rs = _load_routes(args)
+    _check_entrance(rs, args.exclude_entrance)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    if args.val_files:
+        val = select_files(track_dir, args.val_files)
+        files = [f for f in files if f not in val]
+    else:  # the last recordings of the selection, never windows of the same recordings
+        n_val = max(1, round(0.125 * len(files)))
+        files, val = files[:-n_val], files[-n_val:]
+    if not files:
+        raise ParticlepredError("no training recordings left after the validation split")
+    n_future = int(round(args.horizon / 0.2))
+    tr, va = _scenes_for(files, rs, n_future), _scenes_for(val, rs, n_future)
+    if args.exclude_entrance is not None:
+        tr = tr.take(~entrance_mask(tr, rs, args.exclude_entrance))
+        va = va.take(~entrance_mask(va, rs, args.exclude_entrance))
+    if tr.n_windows == 0 or va.n_windows == 0:
+        raise ParticlepredError("no training or validation windows in the selected recordings")
+    if not (np.isfinite(args.tracker_noise) and args.tracker_noise >= 0):
+        raise ParticlepredError(f"--tracker-noise must be >= 0 metres, got {args.tracker_noise}")
+    if args.tracker_noise:
+        from particlepred.learning.augment import tracked_histories
+        from particlepred.scenes.dataset import SceneSet
+
+        # the clean windows plus one copy as a noisy tracker would deliver them, in both splits
+        rng = np.random.default_rng(args.seed)
+        tr = SceneSet.concat([tr, tracked_histories(tr, args.tracker_noise, rng)])
+        va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
+    cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta)
+    pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
+    pred.meta.update(
+        scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or
+        f"{args.scenario}.npz", train_files=[os.path.basename(f)[:-4] for f in files],
+        val_files=[os.path.basename(f)[:-4] for f in val], n_train_windows=tr.n_windows,
+        n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance, tracker_noise_m=args.tracker_noise,
+        command="particlepred " + " ".join(args.argv),
+    )
+    pred.save(args.out)
+    write_card(args.out, pred)
+    print(f"trained {hist['epochs_run']} epochs in {hist['seconds']:.0f} s (best {hist['best_epoch']}), "
+          f"{tr.n_windows} train / {va.n_windows} val windows -> {args.out}")
+
+
+def cmd_evaluate(args):
+    from particlepred.evaluation.evaluate import entrance_mask, evaluate
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.viz import plot_samples, save_figure
+
+    pred = CVAEPredictor.load(args.model)
+    horizon = args.horizon
+    if int(round(horizon / 0.2)) != pred.n_future:
+        raise ParticlepredError(
+            f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s "
+            f"(pass --horizon {pred.n_future * 0.2:g})"
+        )
+    if args.irl and pred.n_future != 5:
+        raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
+    if args.filter and not args.irl:
+        raise ParticlepredError("--filter needs the IRL cost: add --irl")
+    if args.card and args.tracker_noise:
+        raise ParticlepredError("--card records the model's clean-track metrics: drop --tracker-noise")
+    rs = _load_routes(args)
+    _check_entrance(rs, args.entrance)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    scenes = _scenes_for(files, rs, pred.n_future)
+    if args.entrance is not None:
+        scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
+    if args.tracker_noise:
+        from particlepred.learning.augment import tracked_histories
+
+        if not (np.isfinite(args.tracker_noise) and args.tracker_noise > 0):
+            raise ParticlepredError(f"--tracker-noise must be > 0 metres, got {args.tracker_noise}")
+        # histories as a KF tracker on noisy positions delivers them; the futures stay recorded
+        scenes = tracked_histories(scenes, args.tracker_noise, np.random.default_rng(args.seed), exact=True)
+    result, samples = evaluate(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
+    result.update(scenario=args.scenario, files=scenes.meta["files"], model=str(args.model), entrance=args.entrance,
+                  tracker_noise_m=args.tracker_noise)
+    if args.irl:
+        from particlepred.evaluation.planning_eval import evaluate_mpc
+        from particlepred.planning.irl import CostModel
+        from particlepred.viz import plot_cost_check
+
+        # the pred's path is the route posterior's choice, as for the CVAE
+        planning = evaluate_mpc(CostModel.load(args.irl), scenes, rs, routes=samples["routes"][:, 0], examples=3)
+        result["methods"]["mpc"] = planning["method"]
+        result["cost_check"] = planning["cost_check"]
+        if args.cost_figure and planning["examples"]:
+            save_figure(plot_cost_check(scenes, planning["examples"]), args.cost_figure)
+    if args.filter:
+        from particlepred.evaluation.filter_eval import evaluate_filter
+        from particlepred.planning.irl import CostModel
+
+        fe = evaluate_filter(pred, CostModel.load(args.irl), scenes, rs, n_particles=args.filter_particles, seed=args.seed,
+                             pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma)
+        result["methods"]["filter"], result["methods"]["filter_learned_only"] = fe["filter"], fe["learned"]
+        result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"], "obs_sigma_m": args.obs_sigma,
+                                    "log_evidence_per_step": fe["log_evidence_per_step"]}
+    if args.json:
+        write_json(result, args.json)
+    if args.card:
+        from particlepred.learning.card import write_card
+
+        write_card(args.model, pred, result, "particlepred " + " ".join(args.argv))
+    if args.figure:
+        rng = np.random.default_rng(args.seed)
+        windows = sorted(rng.choice(scenes.n_windows, size=min(6, scenes.n_windows), replace=False).tolist())
+        save_figure(plot_samples(rs, scenes, samples, windows), args.figure)
+    m = result["methods"]
+    for name in ("cvae", "kf_ca", "cv"):
+        print(f"{name:>6}: RMSE at {horizon:g} s ego {m[name]['rmse']['ego'][-1]:.3f} m, pred {m[name]['rmse']['pred'][-1]:.3f} m; "
+              f"collision rate {m[name]['collision_rate']:.3f}")
+    if "mpc" in m:
+        cc = result["cost_check"]
+        print(f"   mpc: RMSE at {horizon:g} s pred {m['mpc']['rmse']['pred'][-1]:.3f} m; collision-free {cc['optimum_collision_free']:.4f}, "
+              f"C(opt) <= C(gt) {cc['optimum_cost_le_truth']:.4f}, C(gt) < C(colliding) {cc['truth_lt_colliding']}, "
+              f"median solve {cc['median_solve_ms']:.1f} ms")
+    for name in ("filter", "filter_learned_only"):
+        if name in m:
+            f = m[name]
+            print(f"{name}: RMSE at {horizon:g} s pred {f['rmse']['pred'][-1]:.3f} m, expected ADE {f['expected_ade']:.3f} m, "
+                  f"minADE6 {f['min_ade']['pred']:.3f} m, collision rate {f['collision_rate']:.4f}, mean rho {f['rho_mean']:.3f}")
+    print(f"{result['n_windows']} windows")
+
+
+def cmd_fit_irl(args):
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.planning.fit import fit_irl
+
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    n_held = max(1, round(0.125 * len(files)))
+    train_f, held_f = files[:-n_held], files[-n_held:]
+    if not train_f:
+        raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
+    tr, he = _scenes_for(train_f, rs, 5), _scenes_for(held_f, rs, 5)
+    model = fit_irl(tr, he, rs, stride=args.stride)
+    model.meta.update(scenario=args.scenario, train_files=[os.path.basename(f)[:-4] for f in train_f],
+                      heldout_files=[os.path.basename(f)[:-4] for f in held_f], command="particlepred " + " ".join(args.argv))
+    model.save(args.out)
+    out = {"theta": dict(zip(__import__("particlepred.planning.features", fromlist=["FEATURES"]).FEATURES,
+                             map(float, model.theta))), "scales": model.scales.tolist(), "v_limit": model.v_limit, **model.meta}
+    if args.json:
+        write_json(out, args.json)
+    print(f"theta {out['theta']}; held-out log-lik {model.meta['heldout_loglik']:.3f} "
+          f"(hand-set {model.meta['heldout_loglik_handset']:.3f}, shuffled {model.meta['heldout_loglik_shuffled']:.3f}) -> {args.out}")
