@@ -1,7 +1,9 @@
 """Latency of one filter step at N = 1000, stage by stage, and the CVAE decoder's own forward pass.
 
 Run: ``python benchmarks/bench_filter.py``. Streams the first pairs of the embedded recording
-vehicle_tracks_033 with the ego's recorded future as the plan; medians over the steps.
+vehicle_tracks_033 with the ego's recorded future as the plan; medians over the steps. The
+CVAE's sampling pass (condition, prior draw, decoder) is timed on each window right after its
+step, so the ratio compares two medians measured under the same load.
 """
 
 import time
@@ -29,18 +31,17 @@ def main():
     f = PredictionFilter(pred, CostModel.load(models_dir() / "irl-ft" / "cost.json"), rs, n_particles=N, seed=0)
     windows = np.arange(min(60, scenes.n_windows))
     f.step(scenes, windows[0], scenes.ego_xy[windows[0], 6:])  # warm-up: numba, torch
-    totals, stages = [], {}
+    totals, stages, dec = [], {}, []
+    g = torch.Generator().manual_seed(0)
     for w in windows[1:]:
         t = time.perf_counter()
         f.step(scenes, w, scenes.ego_xy[w, 6:])
         totals.append(time.perf_counter() - t)
         for k, v in f.timings.items():
             stages.setdefault(k, []).append(v)
-    batch = pred.batch(scenes.take(windows[:1]), rs, "posterior")
-    x, surr, mask = pred.tensors(batch)
-    g = torch.Generator().manual_seed(0)
-    dec = []
-    for _ in range(50):
+        # the CVAE's own sampling pass on this window, timed right after its step so that both
+        # see the same load on this shared machine
+        x, surr, mask = pred.tensors(pred.batch(scenes.take(np.array([w])), rs, "posterior", targets=False))
         t = time.perf_counter()
         pred.model.sample(x, surr, mask, N, g)
         dec.append(time.perf_counter() - t)

@@ -98,6 +98,17 @@ class RouteSet:
             object.__setattr__(self, "_packed", cached)  # frozen dataclass: a cache, not state
         return cached
 
+    def pair_frame(self, ego_route, pred_route):
+        """The :class:`~particlepred.geometry.pairframe.PairFrame` of two routes (None if they
+        never meet), computed once per pair and kept: every window of a stream asks again."""
+        from particlepred.geometry.pairframe import PairFrame
+
+        cache = self.__dict__.setdefault("_frames", {})
+        key = (int(ego_route), int(pred_route))
+        if key not in cache:
+            cache[key] = PairFrame.from_paths(self.paths[key[0]], self.paths[key[1]])
+        return cache[key]
+
     def project(self, xy):
         """s and d of points (..., 2) on every route: two arrays (R, ...)."""
         from particlepred.geometry import _kernels

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from particlepred.evaluation.baselines import KFConfig, kf_ca
-from particlepred.geometry.pairframe import PairFrame
 from particlepred.geometry.route_posterior import route_posterior
 
 ROLES = ("pred", "ego")
@@ -76,12 +75,7 @@ def choose_frames(scenes, routeset, routes="truth"):
     rts = np.zeros((W, 2), np.int64)
     s0 = np.zeros((W, 2))
     probs = None if routes == "truth" else np.zeros((W, 2, len(routeset)))
-    cache = {}
-
-    def frame(re, rp):
-        if (re, rp) not in cache:
-            cache[(re, rp)] = PairFrame.from_paths(routeset.paths[re], routeset.paths[rp])
-        return cache[(re, rp)]
+    frame = routeset.pair_frame
 
     for w in range(W):
         if routes == "truth":
@@ -110,7 +104,8 @@ def choose_frames(scenes, routeset, routes="truth"):
     return rts, s0, probs
 
 
-def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True):
+def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True,
+                surroundings=True):
     """Features, prior and (if the future is in ``scenes``) targets for every window.
 
     Parameters
@@ -125,6 +120,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     targets : bool
         Also compute the training targets when the scenes hold the future (inference
         does not need them).
+    surroundings : bool
+        Build the surrounding-vehicle features (a model without them gets empty ones).
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -161,7 +158,11 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     rel = _rot(a["pred_xy"][:, H - 1] - e_now, e_psi)
     relv = _rot(a["pred_v"][:, H - 1] - a["ego_v"][:, H - 1], e_psi)
     feats += [rel, relv]
-    surr, mask = surround_features(scenes)
+    if surroundings:
+        surr, mask = surround_features(scenes)
+    else:
+        K = a["surr_xy"].shape[1]
+        surr, mask = np.zeros((W, K, N_SURR_FEAT)), np.zeros((W, K), bool)
     return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0, probs)
 
 

@@ -59,7 +59,8 @@ class CVAEPredictor:
 
     def batch(self, scenes, routeset, routes="posterior", targets=True):
         """Model inputs for ``scenes`` (see :func:`particlepred.learning.features.build_batch`)."""
-        return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets)
+        return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
+                           surroundings=self.model.config.use_surr)
 
     def sample(self, batch, routeset, n, generator):
         """``n`` joint futures per window.
