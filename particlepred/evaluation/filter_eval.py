@@ -18,20 +18,14 @@ from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
 
 
-def _log_evidence(f, obs):
-    """log p(next observation | the past) under the filter's ρ mixture: how well the ρ
-    likelihood kernel explains the stream (the criterion ``obs_sigma_m`` was chosen by)."""
-    opt1, surv1 = f._previous
-    prior = (1 - f.ratio.forgetting) * f.ratio.p + f.ratio.forgetting * f.ratio.p0
-    like = f.ratio.rho * f._kernel(obs, opt1[None]) + (1 - f.ratio.rho) * f._kernel(obs, surv1)
-    return float(np.log(np.sum(prior * like) + 1e-300))
-
-
 def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, seed=0, pair_stride=1, **filter_kw):
     """Stream every ``pair_stride``-th pair of ``scenes``; returns ``{"filter": ..., "learned": ...,
     "n_pairs", "n_windows", "log_evidence_per_step"}``, each method with ``rmse``/``rmse_std``
     (pred), ``expected_ade``, ``min_ade``/``min_fde`` (K = 6), ``collision_rate``, ``rho_mean``
-    and ``rho_final_median``. A gap in a pair's windows restarts its stream."""
+    and ``rho_final_median``. A gap in a pair's windows restarts its stream.
+    ``log_evidence_per_step`` is the filter's mean log density of each new observation under
+    its ρ mixture: how well the ρ likelihood kernel explains the streams (the criterion
+    ``obs_sigma_m`` was chosen by)."""
     a, H = scenes.arrays, scenes.n_hist
     keys = scenes.pair_keys()
     pairs = np.unique(keys, axis=0)[::pair_stride]
@@ -47,9 +41,9 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
             for k, w in enumerate(ws):
                 if k and a["t0"][w] - a["t0"][ws[k - 1]] != 2:  # not the next 0.2 s (t0 in 10 Hz frames)
                     f.reset()
-                if name == "filter" and f._previous is not None:
-                    evidence.append(_log_evidence(f, a["pred_xy"][w, H - 1]))
                 r = f.step(scenes, w, ego_plan=a["ego_xy"][w, H:])
+                if name == "filter" and r.ratio_updated:
+                    evidence.append(r.log_evidence)
                 gt = a["pred_xy"][w, H:]
                 mean_xy.append(r.pred_xy.mean(0))
                 gt_xy.append(gt)

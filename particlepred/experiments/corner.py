@@ -49,7 +49,7 @@ def constant_speed_ego(scenes, w, speed, routeset):
     if not (np.isfinite(speed) and speed >= 0):
         raise ValueError(f"speed must be finite and >= 0, got {speed!r}")
     one = scenes.take(np.array([w]))
-    a = {k: np.array(v) for k, v in one.arrays.items()}
+    a = dict(one.arrays)  # take() already copied the window: edit it in place
     H = one.n_hist
     T = a["ego_xy"].shape[1]
     F = T - H

@@ -126,14 +126,18 @@ def corner_cases(scenes, routeset, predictor, cost_model, speeds=SPEEDS, r_value
         raise ValueError(f"only {len(cands)} windows qualify for the corner cases, rank {rank} asked")
     c = cands[rank]
     a = scenes.arrays
-    cases = _cases(scenes, routeset, predictor, cost_model, c.window, speeds, r_values, n_particles, seed, filter_kw)
+
+    def run(k):
+        return _cases(scenes, routeset, predictor, cost_model, k.window, speeds, r_values, n_particles, seed, filter_kw)
+
+    per_scene = [run(k) for k in cands] if all_candidates else None
+    cases = per_scene[rank] if all_candidates else run(c)
     scene = {"file": scenes.meta["files"][int(a["file"][c.window])], "ego_id": int(a["ego_id"][c.window]),
              "pred_id": int(a["pred_id"][c.window]), "t0": int(a["t0"][c.window]), "window": int(c.window),
              "rank": int(rank), "n_candidates": len(cands), "t_pred_s": c.t_pred, "t_ego_at_mean_speed_s": c.t_ego_at_mid}
     out = {"scene": scene, "r": [float(r) for r in r_values], "cases": cases}
     if all_candidates:
-        every = [x for k in cands for x in _cases(scenes, routeset, predictor, cost_model, k.window, speeds,
-                                                  r_values, n_particles, seed, filter_kw)]
+        every = [x for cs in per_scene for x in cs]
         feas = [x for x in every if x["feasible"]]
         out["all_candidates"] = {
             "n_scenes": len(cands), "n_cases": len(every),

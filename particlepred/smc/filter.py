@@ -65,6 +65,7 @@ class StepResult:
     widened: bool
     collision_rate: float
     collision_rate_learned: float  # the kept CVAE samples, unweighted: the pure-learning rate
+    log_evidence: float  # log density of this step's observation under the last prediction (NaN if not updated)
     route_probs: np.ndarray
     rho_mean: float
     rho_ci90: tuple
@@ -337,7 +338,7 @@ class PredictionFilter:
         probs = batch.route_probs[0, 0]  # the pred's posterior behind this step's frame
         lap("collision_and_outputs")
         self.last = StepResult(res, sd, normalized(logw), ess(logw), int(n_s), int(len(keep)), n_opt,
-                          bool(n_s < self.min_survivors), coll,
-                               float(hits[: len(keep)].mean()), probs, self.ratio.mean,
+                          bool(n_s < self.min_survivors), coll, float(hits[: len(keep)].mean()),
+                          float(self.ratio.log_evidence) if updated else float("nan"), probs, self.ratio.mean,
                           self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt.fallback))
         return self.last

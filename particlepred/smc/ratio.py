@@ -53,6 +53,7 @@ class RatioPosterior:
         self.p = self.p0.copy()
         self.forgetting = forgetting
         self.r_max = r_max
+        self.log_evidence = float("nan")
 
     def reset(self):
         """Back to the prior (a new pair)."""
@@ -61,14 +62,18 @@ class RatioPosterior:
     def update(self, l_opt, l_s):
         """Bayes update with the two likelihoods; non-finite or all-zero ones leave p unchanged.
 
-        Returns True when the update was applied (False flags a skipped observation).
+        Returns True when the update was applied (False flags a skipped observation). An
+        applied update leaves in ``log_evidence`` the log predictive density of the observation,
+        log Σ_ρ p(ρ) (ρ L_opt + (1 - ρ) L_s) (NaN after a skipped one).
         """
+        self.log_evidence = float("nan")
         if not (np.isfinite(l_opt) and np.isfinite(l_s)) or l_opt < 0 or l_s < 0 or l_opt + l_s <= 0:
             return False
         m = max(l_opt, l_s)
         like = self.rho * (l_opt / m) + (1.0 - self.rho) * (l_s / m)
         prior = (1.0 - self.forgetting) * self.p + self.forgetting * self.p0
         post = prior * like
+        self.log_evidence = float(np.log(post.sum()) + np.log(m))
         self.p = post / post.sum()
         return True
 
