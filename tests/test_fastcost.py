@@ -1,4 +1,4 @@
-"""The numpy cost mirror equals the torch reference (values and the interaction gradient)."""
+"""The numpy and numba costs equal the torch reference (values, and the interaction gradient)."""
 
 import numpy as np
 import pytest
@@ -36,16 +36,30 @@ def test_cost_and_rollout_match_torch(setup):
         np.testing.assert_allclose(fastcost.path_point(p, s, d)[0], xy_t, atol=1e-10)
 
 
-def test_interaction_gradient_matches_autograd(setup):
-    P, U, cm = setup
+def _autograd_interaction(u, p, cm):
     th = np.zeros(5)
     th[0] = cm.theta[0]
+    t = torch.as_tensor(u).clone().requires_grad_(True)
+    cost(t, p, th, cm.scales, cm.v_limit).backward()
+    return t.grad.numpy()
+
+
+def _kernel(u, p, cm):
+    from particlepred.planning import _kernels
+    from particlepred.planning.features import GAP_SCALE_M
+
+    return _kernels.cost_and_grad(np.ascontiguousarray(u, float), p.s0, p.v0, p.d0, p.a0, p.dt,
+                                  np.asarray(p.path_s, float), np.asarray(p.path_xy, float),
+                                  np.asarray(p.path_heading, float), np.asarray(p.ego_xy, float), p.r_sum,
+                                  cm.theta / cm.scales, cm.v_limit, GAP_SCALE_M)
+
+
+def test_interaction_gradient_matches_autograd(setup):
+    P, U, cm = setup
     checked = 0
     for p, u in zip(P, U):
-        t = torch.as_tensor(u).clone().requires_grad_(True)
-        cost(t, p, th, cm.scales, cm.v_limit).backward()
-        g = fastcost.interaction_grad(u, p, cm.theta[0] / cm.scales[0])
-        np.testing.assert_allclose(g, t.grad.numpy(), rtol=1e-8, atol=1e-12)
+        _, g = _kernel(u, p, cm)
+        np.testing.assert_allclose(g, _autograd_interaction(u, p, cm), rtol=1e-8, atol=1e-12)
         checked += np.abs(g).max() > 1e-6  # some windows are close enough for a real gradient
     assert checked >= 1
 
@@ -59,19 +73,14 @@ def test_state_cost_of_a_rollout_equals_the_control_cost(setup):
 
 
 def test_numba_kernel_matches_the_numpy_mirror(setup):
-    from particlepred.planning import _kernels
-    from particlepred.planning.features import GAP_SCALE_M
-
     P, U, cm = setup
     w = cm.theta / cm.scales
     rng = np.random.default_rng(1)
     for p, u in zip(P, U):
         uu = u + rng.normal(0, 0.5, u.shape)
-        c, g = _kernels.cost_and_grad(uu, p.s0, p.v0, p.d0, p.a0, p.dt, np.asarray(p.path_s, float),
-                                      np.asarray(p.path_xy, float), np.asarray(p.path_heading, float),
-                                      np.asarray(p.ego_xy, float), p.r_sum, w, cm.v_limit, GAP_SCALE_M)
+        c, g = _kernel(uu, p, cm)
         assert c == pytest.approx(fastcost.control_cost(uu, p, w, cm.v_limit), rel=1e-11)
-        np.testing.assert_allclose(g, fastcost.interaction_grad(uu, p, w[0]), rtol=1e-9, atol=1e-13)
+        np.testing.assert_allclose(g, _autograd_interaction(uu, p, cm), rtol=1e-9, atol=1e-13)
 
 
 def test_batched_numba_state_costs_match_the_numpy_mirror(setup):

@@ -1,8 +1,8 @@
 """numba kernel of the MPC's inner loop: C(u) and ∂(interaction)/∂u for one control sequence.
 
-The same arithmetic as :func:`particlepred.planning.fastcost.control_cost` and
-:func:`~particlepred.planning.fastcost.interaction_grad` (``tests/test_fastcost.py`` checks
-all three agree), fused into one pass over the F steps: the SCP evaluates it once per
+The same arithmetic as :func:`particlepred.planning.fastcost.control_cost` and torch
+autograd of the interaction term (``tests/test_fastcost.py`` checks both), fused into one
+pass over the F steps: the SCP evaluates it once per
 iteration, where the numpy version's dozens of small array calls cost ~100 µs. Imported lazily
 by the MPC, so ``import particlepred`` never pays numba's start-up.
 """

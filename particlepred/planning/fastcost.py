@@ -1,10 +1,10 @@
-"""The IRL cost and its interaction gradient in plain numpy, for the filter's hot path.
+"""The IRL cost in plain numpy: rollout, path points and C for the MPC's results.
 
 :mod:`particlepred.planning.features` is the reference: torch, so the IRL fit gets Hessians
-from autograd. A torch call on five time steps costs more in dispatch than in arithmetic,
-so the MPC's merit function, the SCP's linearisation and the weighting of N particles use
-these numpy mirrors instead. ``tests/test_fastcost.py`` checks them against the torch
-reference to 1e-10.
+from autograd. A torch call on five time steps costs more in dispatch than in arithmetic, so
+the MPC evaluates its result here, and the SCP loop and the weighting of N particles use the
+fused numba versions in :mod:`particlepred.planning._kernels`. ``tests/test_fastcost.py``
+checks all three against each other.
 """
 
 from __future__ import annotations
@@ -61,20 +61,3 @@ def control_cost(u, p, weights, v_limit):
     """C(u) for controls (..., F, 2)."""
     _, s, d = rollout(u, p)
     return state_cost(s, d, p, weights, v_limit)
-
-
-def interaction_grad(u, p, weight):
-    """∂/∂u of the interaction term ``weight · Σ_t exp(-gap_t)`` for one control sequence (F, 2)."""
-    F, dt = len(u), p.dt
-    _, s, d = rollout(u, p)
-    xy, dxy_ds, n = path_point(p, s, d)
-    diff = xy - p.ego_xy
-    dist = np.sqrt((diff**2).sum(-1) + 1e-9)
-    e = weight * np.exp(-(dist - p.r_sum) / GAP_SCALE_M) / GAP_SCALE_M
-    g_xy = -(e / dist)[:, None] * diff  # ∂cost/∂xy_t
-    gs, gd = (g_xy * dxy_ds).sum(-1), (g_xy * n).sum(-1)
-    # s_t = s0 + dt Σ_{k<=t} v_k, v_k = v0 + dt Σ_{j<=k} a_j: ∂s_t/∂a_j = dt² (t - j + 1) for j <= t
-    k = np.arange(F)
-    ds_da = dt * dt * np.clip(k[:, None] - k[None, :] + 1, 0, None)
-    dd_dw = dt * (k[:, None] >= k[None, :])
-    return np.stack([ds_da.T @ gs, dd_dw.T @ gd], -1)

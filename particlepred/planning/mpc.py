@@ -23,7 +23,7 @@ import cvxpy as cp
 import numpy as np
 import torch
 
-from particlepred.planning.fastcost import control_cost, interaction_grad, path_point
+from particlepred.planning.fastcost import control_cost, path_point
 from particlepred.planning.fastcost import rollout as fast_rollout
 from particlepred.planning.features import FEATURES, GAP_SCALE_M, cost
 
@@ -182,23 +182,33 @@ class MPC:
             return float(control_cost(np.asarray(u, dtype=np.float64), p, self.weights, self.cm.v_limit))
         return float(cost(torch.as_tensor(u, dtype=torch.float64), p, self.cm.theta, self.cm.scales, self.cm.v_limit))
 
+    def _path_args(self, p):
+        """The problem's path and plan as the numba kernels take them."""
+        a = np.ascontiguousarray
+        return (a(p.path_s, dtype=np.float64), a(p.path_xy, dtype=np.float64), a(p.path_heading, dtype=np.float64),
+                a(p.ego_xy, dtype=np.float64), p.r_sum, self.weights, self.cm.v_limit, GAP_SCALE_M)
+
     def _cost_grad(self, u, p):
         """(C(u), ∂ interaction / ∂u): one fused numba pass for ``"osqp"``, torch for ``"cvxpy"``."""
         if self.backend == "osqp":
             from particlepred.planning import _kernels
 
             return _kernels.cost_and_grad(np.ascontiguousarray(u, dtype=np.float64), p.s0, p.v0, p.d0, p.a0, p.dt,
-                                          self._arr(p.path_s), self._arr(p.path_xy), self._arr(p.path_heading),
-                                          self._arr(p.ego_xy), p.r_sum, self.weights, self.cm.v_limit, GAP_SCALE_M)
+                                          *self._path_args(p))
         return self.true_cost(u, p), self._interaction_grad(u, p)
 
-    @staticmethod
-    def _arr(x):
-        return np.ascontiguousarray(x, dtype=np.float64)
+    def state_costs(self, s, d, p):
+        """C of K futures given as absolute arc lengths and offsets (K, F) on ``p``'s path -> (K,):
+        :func:`~particlepred.planning.fastcost.state_cost` as one numba loop (numpy spends
+        about 1 ms on temporaries for K = 1000), for weighting particles."""
+        from particlepred.planning import _kernels
+
+        a = np.ascontiguousarray
+        return _kernels.state_costs(a(s, dtype=np.float64), a(d, dtype=np.float64), p.s0, p.v0, p.a0, p.dt,
+                                    *self._path_args(p))
 
     def _interaction_grad(self, u, p):
-        if self.backend == "osqp":
-            return interaction_grad(np.asarray(u, dtype=np.float64), p, self.weights[0])
+        """∂ interaction / ∂u by torch autograd (the ``"cvxpy"`` reference backend)."""
         t = torch.as_tensor(u, dtype=torch.float64).clone().requires_grad_(True)
         th = np.zeros(len(FEATURES))
         th[0] = self.cm.theta[0]

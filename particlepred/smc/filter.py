@@ -44,7 +44,6 @@ import torch
 from particlepred.evaluation.metrics import path_heading
 from particlepred.geometry.footprint import overlaps
 from particlepred.planning.demos import problems
-from particlepred.planning.features import GAP_SCALE_M
 from particlepred.planning.mpc import MPC
 from particlepred.smc.ratio import RatioPosterior
 from particlepred.smc.resampling import ess, normalized, systematic
@@ -224,17 +223,6 @@ class PredictionFilter:
         m = np.einsum("ki,ij,kj->k", r, Si, r)
         return float(np.mean(np.exp(-0.5 * m)) / (2 * np.pi * np.sqrt(np.linalg.det(S))))
 
-    def _costs(self, s, d, p):
-        """C of futures (K, F) in absolute arc length: :func:`~particlepred.planning.fastcost.
-        state_cost`, as one numba loop (the numpy version spends ~1 ms on temporaries)."""
-        from particlepred.planning import _kernels
-
-        a = np.ascontiguousarray
-        return _kernels.state_costs(a(s, dtype=np.float64), a(d, dtype=np.float64), p.s0, p.v0, p.a0, p.dt,
-                                    a(p.path_s, dtype=np.float64), a(p.path_xy, dtype=np.float64),
-                                    a(p.path_heading, dtype=np.float64), a(p.ego_xy, dtype=np.float64), p.r_sum,
-                                    self.mpc.weights, self.cost_model.v_limit, GAP_SCALE_M)
-
     def _warm_start(self):
         """The previous optimum shifted by one step, its last control repeated (the MPC drops
         it for zero controls when it is infeasible from the new state)."""
@@ -311,8 +299,8 @@ class PredictionFilter:
         # directly (no Cartesian -> Frenet projection of N trajectories).
         s_k = out["sd"][0, keep, 0, :, 0] + batch.s0[0, 0]
         d_k = out["sd"][0, keep, 0, :, 1]
-        c_k = self._costs(s_k, d_k, p)
-        c_opt = float(self._costs(opt.s[None], opt.d[None], p)[0])
+        c_k = self.mpc.state_costs(s_k, d_k, p)
+        c_opt = float(self.mpc.state_costs(opt.s[None], opt.d[None], p)[0])
         logw = self._log_weights(c_k, c_opt, n_opt)
         lap("weights")
         idx = self.resampler(logw, self.rng, self.n)
