@@ -89,3 +89,14 @@ def test_corrupt_scene_file(tmp_path):
     bad.write_bytes(b"garbage")
     with pytest.raises(DataError, match="bad.npz"):
         SceneSet.load(bad)
+
+
+def test_pair_windows_are_one_pair_in_time_order(ft_files, ft_routes):
+    from particlepred.scenes.build import build_scenes
+
+    scenes = build_scenes(ft_files[:1], ft_routes)
+    keys = scenes.pair_keys()
+    for key in np.unique(keys, axis=0)[:5]:
+        ws = scenes.pair_windows(key)
+        assert len(ws) == int((keys == key).all(1).sum()) and (keys[ws] == key).all()
+        assert (np.diff(scenes.t0[ws]) > 0).all()

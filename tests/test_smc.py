@@ -84,9 +84,7 @@ def stream(ft_files, ft_routes):
     from particlepred.scenes.build import build_scenes
 
     scenes = build_scenes(ft_files[:1], ft_routes)
-    keys = scenes.pair_keys()
-    ws = np.flatnonzero((keys == keys[0]).all(1))
-    ws = ws[np.argsort(scenes.t0[ws])][:3]
+    ws = scenes.pair_windows(scenes.pair_keys()[0])[:3]
     return scenes, ws, CVAEPredictor.load(models_dir() / "cvae-ft-1s"), CostModel.load(models_dir() / "irl-ft" / "cost.json")
 
 

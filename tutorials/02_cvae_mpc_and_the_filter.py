@@ -48,9 +48,7 @@ print(f"C(optimum) = {opt.cost:.2f} <= C(recorded) = {mpc.true_cost(u_true, p):.
 # ρ = P(rational) starts uniform; each new observation updates it.
 
 # %%
-keys = scenes.pair_keys()
-stream = np.flatnonzero((keys == keys[w]).all(1))
-stream = stream[np.argsort(scenes.t0[stream])]
+stream = scenes.pair_windows(scenes.pair_keys()[w])
 filt = PredictionFilter(cvae, cost, routes, n_particles=300, seed=0)
 for k in stream[:6]:
     r = filt.step(scenes, k, ego_plan=scenes.ego_xy[k, 6:])

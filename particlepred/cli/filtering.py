@@ -24,8 +24,7 @@ def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=
         chosen = pairs[sel[0]]
     else:
         chosen = pairs[np.argmax(counts)]
-    ws = np.flatnonzero((keys == chosen).all(1))
-    ws = ws[np.argsort(scenes.t0[ws])]
+    ws = scenes.pair_windows(chosen)
     from particlepred.smc.ratio import RatioPosterior
 
     f = PredictionFilter(pred, CostModel.load(cost_path), rs, n_particles=n_particles, seed=seed,

@@ -27,15 +27,13 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
     its ρ mixture: how well the ρ likelihood kernel explains the streams (the criterion
     ``obs_sigma_m`` was chosen by)."""
     a, H = scenes.arrays, scenes.n_hist
-    keys = scenes.pair_keys()
-    pairs = np.unique(keys, axis=0)[::pair_stride]
+    pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
     rng = np.random.default_rng(seed)
     out, evidence = {}, []
     for name in ("filter", "learned"):
         mean_xy, gt_xy, six, eade, coll, rho, rho_last = [], [], [], [], [], [], []
         for pk in pairs:
-            ws = np.flatnonzero((keys == pk).all(1))
-            ws = ws[np.argsort(a["t0"][ws])]
+            ws = scenes.pair_windows(pk)
             ratio = FixedRatio(0.0) if name == "learned" else None
             f = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, ratio=ratio, seed=seed, **filter_kw)
             for k, w in enumerate(ws):

@@ -80,6 +80,11 @@ class SceneSet:
         a = self.arrays
         return np.column_stack([a["file"], a["ego_id"], a["pred_id"]]).astype(np.int64)
 
+    def pair_windows(self, key):
+        """The windows of one pair ``(file, ego_id, pred_id)`` in time order: its stream."""
+        ws = np.flatnonzero((self.pair_keys() == np.asarray(key)).all(1))
+        return ws[np.argsort(self.arrays["t0"][ws], kind="stable")]
+
     def n_pairs(self):
         return len(np.unique(self.pair_keys(), axis=0)) if self.n_windows else 0
 
