@@ -30,11 +30,12 @@ class TrainConfig:
     weight_decay: float = 1e-4
     patience: int = 25
     seed: int = 0
-    z_dim: int = 8
-    hidden: int = 128
-    beta: float = 0.1
-    dropout: float = 0.1
-    use_surr: bool = True
+    # the model's own settings default to the model's defaults (one place to change them)
+    z_dim: int = CVAEConfig.z_dim
+    hidden: int = CVAEConfig.hidden
+    beta: float = CVAEConfig.beta
+    dropout: float = CVAEConfig.dropout
+    use_surr: bool = CVAEConfig.use_surr
     frames: str = "posterior"
 
 
