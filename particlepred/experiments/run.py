@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.experiments.corner import SPEEDS, CornerScene, constant_speed_ego, corner_candidates, feasibility
+from particlepred.experiments.corner import SPEEDS, constant_speed_ego, corner_candidates, feasibility
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
 
@@ -53,23 +53,22 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
     if stride is not None and ego != "recorded":
         raise ValueError("stride selects recorded windows: use it with ego='recorded'")
     if stride is not None:
-        cands = [CornerScene(int(w), float(scenes.arrays["t_pred"][w]), float("nan"))
-                 for w in range(0, scenes.n_windows, int(stride))][:max_windows]
+        windows = list(range(0, scenes.n_windows, int(stride)))[:max_windows]
     else:
-        cands = corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)[:max_windows]
+        windows = [c.window for c in corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)[:max_windows]]
     rates, learned, where, ade, eade = [], [], [], [], []
-    for c in cands:
+    for w in windows:
         for v in speeds if ego == "constant-speed" else (None,):
             if v is None:
-                one, plan = scenes.take(np.array([c.window])), scenes.arrays["ego_xy"][c.window, scenes.n_hist:]
+                one, plan = scenes.take(np.array([w])), scenes.arrays["ego_xy"][w, scenes.n_hist:]
             else:
-                one, plan = constant_speed_ego(scenes, c.window, v, routeset)
+                one, plan = constant_speed_ego(scenes, w, v, routeset)
             steps = [_step(predictor, cost_model, routeset, one, 0, plan, r, n_particles, seed, **filter_kw) for r in r_grid]
             rates.append([s.collision_rate for s in steps])
             learned.append(steps[0].collision_rate_learned)
-            where.append((int(c.window), v))
+            where.append((int(w), v))
             if v is None:  # the recorded pred future answers the recorded ego: score against it
-                gt = scenes.arrays["pred_xy"][c.window, scenes.n_hist:]
+                gt = scenes.arrays["pred_xy"][w, scenes.n_hist:]
                 ade.append([float(np.hypot(*(s.pred_xy.mean(0) - gt).T).mean()) for s in steps])
                 eade.append([float(np.hypot(*(s.pred_xy - gt).transpose(2, 0, 1)).mean()) for s in steps])
     rates = np.array(rates).reshape(len(where), len(r_grid))
@@ -83,7 +82,7 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
         "n_scenes": len(where),
         "collision_rate_learned": float(np.mean(learned)) if learned else None,
         "ego": ego,
-        "n_windows": len(cands),
+        "n_windows": len(windows),
         "n_scenes_colliding_at_r0": int((rates[:, 0] > 0).sum()) if len(where) else 0,
     }
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -85,29 +86,28 @@ class RouteSet:
         """A copy with some fields replaced (the set itself is immutable)."""
         return replace(self, **changes)
 
-    @property
+    @cached_property  # writes the instance __dict__ directly, so it works on the frozen dataclass
     def packed(self):
         """All paths' vertices, arc lengths and headings end to end, and the (R + 1,) offsets
         between them: what the one-call kernels of the route posterior read."""
-        cached = self.__dict__.get("_packed")
-        if cached is None:
-            cached = (np.ascontiguousarray(np.concatenate([p.xy for p in self.paths]), dtype=np.float64),
-                      np.ascontiguousarray(np.concatenate([p.s for p in self.paths]), dtype=np.float64),
-                      np.ascontiguousarray(np.concatenate([p.heading for p in self.paths]), dtype=np.float64),
-                      np.concatenate([[0], np.cumsum([len(p.s) for p in self.paths])]).astype(np.int64))
-            object.__setattr__(self, "_packed", cached)  # frozen dataclass: a cache, not state
-        return cached
+        return (np.ascontiguousarray(np.concatenate([p.xy for p in self.paths]), dtype=np.float64),
+                np.ascontiguousarray(np.concatenate([p.s for p in self.paths]), dtype=np.float64),
+                np.ascontiguousarray(np.concatenate([p.heading for p in self.paths]), dtype=np.float64),
+                np.concatenate([[0], np.cumsum([len(p.s) for p in self.paths])]).astype(np.int64))
+
+    @cached_property
+    def _frames(self):
+        return {}  # (ego route, pred route) -> PairFrame, filled by pair_frame
 
     def pair_frame(self, ego_route, pred_route):
         """The :class:`~particlepred.geometry.pairframe.PairFrame` of two routes (None if they
         never meet), computed once per pair and kept: every window of a stream asks again."""
         from particlepred.geometry.pairframe import PairFrame
 
-        cache = self.__dict__.setdefault("_frames", {})
         key = (int(ego_route), int(pred_route))
-        if key not in cache:
-            cache[key] = PairFrame.from_paths(self.paths[key[0]], self.paths[key[1]])
-        return cache[key]
+        if key not in self._frames:
+            self._frames[key] = PairFrame.from_paths(self.paths[key[0]], self.paths[key[1]])
+        return self._frames[key]
 
     def project(self, xy):
         """s and d of points (..., 2) on every route: two arrays (R, ...)."""
