@@ -1,11 +1,15 @@
 """Latency of one filter step at N = 1000, stage by stage, and the CVAE decoder's own forward pass.
 
-Run: ``python benchmarks/bench_filter.py``. Streams the first pairs of the embedded recording
-vehicle_tracks_033 with the ego's recorded future as the plan; medians over the steps. The
+Run: ``python benchmarks/bench_filter.py [--horizon 3]``. Streams the first pairs of the
+embedded recording vehicle_tracks_033 with the ego's recorded future as the plan; medians over
+the steps (1 s: ``cvae-ft-1s`` with ``irl-ft``; 3 s: ``cvae-ft-3s`` with ``irl-ft-3s``). torch
+runs on one thread: on this 2-core machine a second thread makes the CVAE pass 50x slower when
+another process is busy. The
 CVAE's sampling pass (condition, prior draw, decoder) is timed on each window right after its
 step, so the ratio compares two medians measured under the same load.
 """
 
+import argparse
 import time
 import warnings
 
@@ -17,6 +21,7 @@ from particlepred.learning.predictor import CVAEPredictor
 from particlepred.planning.irl import CostModel
 from particlepred.resources import data_dir, models_dir, routeset_path
 from particlepred.scenes.build import build_scenes
+from particlepred.scenes.selection import Criteria
 from particlepred.smc.filter import PredictionFilter
 
 warnings.filterwarnings("ignore")
@@ -24,13 +29,20 @@ N = 1000
 
 
 def main():
-    torch.set_num_threads(2)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0])
+    three = ap.parse_args().horizon == 3.0
+    torch.set_num_threads(1)
     rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
-    scenes = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs)
-    pred = CVAEPredictor.load(models_dir() / "cvae-ft-1s")
-    f = PredictionFilter(pred, CostModel.load(models_dir() / "irl-ft" / "cost.json"), rs, n_particles=N, seed=0)
+    F = 15 if three else 5
+    scenes = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs,
+                          Criteria(n_future=F))
+    pred = CVAEPredictor.load(models_dir() / ("cvae-ft-3s" if three else "cvae-ft-1s"))
+    cost = CostModel.load(models_dir() / ("irl-ft-3s" if three else "irl-ft") / "cost.json")
+    f = PredictionFilter(pred, cost, rs, n_particles=N, seed=0)
     windows = np.arange(min(60, scenes.n_windows))
     f.step(scenes, windows[0], scenes.ego_xy[windows[0], 6:])  # warm-up: numba, torch
+    print(f"horizon {F * 0.2:g} s")
     totals, stages, dec = [], {}, []
     g = torch.Generator().manual_seed(0)
     for w in windows[1:]:

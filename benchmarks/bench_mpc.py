@@ -11,7 +11,6 @@ import warnings
 import numpy as np
 
 from particlepred.geometry.routeset import RouteSet
-from particlepred.planning.demos import problems
 from particlepred.planning.irl import CostModel
 from particlepred.planning.mpc import MPC
 from particlepred.resources import data_dir, models_dir, routeset_path
@@ -25,7 +24,7 @@ def main():
     csv = data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv"
     scenes = build_scenes([str(csv)], rs)
     cm = CostModel.load(models_dir() / "irl-ft" / "cost.json")
-    P, _ = problems(scenes, rs, windows=np.arange(0, scenes.n_windows, 2))
+    P, _ = cm.problems(scenes, rs, windows=np.arange(0, scenes.n_windows, 2))
     res = {}
     for backend in ("osqp", "cvxpy"):
         mpc = MPC(cm, backend=backend)
@@ -37,9 +36,9 @@ def main():
             full.append(time.perf_counter() - t)
             iters.append(r.iterations)
             costs.append(r.cost)
-            g = np.zeros((mpc.F, 2))
+            x = np.concatenate([r.u[:, 0], r.u[:, 1]])
             t = time.perf_counter()
-            mpc.sub.solve(p, cm.v_limit, g, r.u, 0.5)  # one subproblem at the optimum
+            mpc._subsolve(x, np.zeros_like(x), p, 0.5)  # one subproblem at the optimum
             single.append(time.perf_counter() - t)
         res[backend] = (np.median(full), np.median(single), np.median(iters), np.array(costs))
         print(f"{backend:>5}: full SCP median {1e3 * np.median(full):.2f} ms (p90 {1e3 * np.percentile(full, 90):.2f}), "

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from particlepred.adapters import Observation, from_filterpy_ca, from_interaction_row, to_filterpy_ca
-from particlepred.evaluation.baselines import KFConfig, _kalman
+from particlepred.kinematics import KFConfig, _kalman
 from particlepred.smc.recorder import Recorder
 
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from particlepred.evaluation.baselines import KFConfig, _kalman, constant_velocity, kf_ca, tune_kf
+from particlepred.evaluation.baselines import constant_velocity
+from particlepred.kinematics import KFConfig, _kalman, kf_ca, tune_kf
 from particlepred.evaluation.metrics import collision_rate, min_ade_fde, rmse_table
 
 

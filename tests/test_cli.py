@@ -216,12 +216,16 @@ def test_stream_options_change_how_rho_moves(tmp_path):
 
     base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
             "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--n-particles", "100"]
-    finals = {}
-    for sigma in ("0.02", "0.3"):
+    gaps, outs = {}, {}
+    for sigma in ("0.005", "0.3"):
         js = tmp_path / f"s{sigma}.json"
-        assert main(base + ["--obs-sigma", sigma, "--json", str(js)]) == 0
-        out = json.loads(js.read_text())
-        assert out["obs_sigma_m"] == float(sigma) and out["weighting"] == "tempered"
-        finals[sigma] = out["steps"][-1]["rho_mean"]
-    assert finals["0.02"] < finals["0.3"] < 0.5  # the narrow kernel tells the models apart faster
+        assert main(base + ["--obs-sigma", sigma, "--rho0", "0.3", "--switch-rate", "1.0", "--json", str(js)]) == 0
+        out = outs[sigma] = json.loads(js.read_text())
+        assert out["obs_sigma_m"] == float(sigma) and out["weighting"] == "mixture"
+        assert out["rho0"] == 0.3 and out["switch_rate"] == 1.0
+        assert out["steps"][0]["rho_mean"] == pytest.approx(0.3, abs=0.01)  # the prior's mean before any evidence
+        gaps[sigma] = np.mean([abs(s["log_l"][0] - s["log_l"][1]) for s in out["steps"][1:]])
+    assert gaps["0.3"] < gaps["0.005"]  # a wide observation noise tells the hypotheses apart less
     assert main(base + ["--forgetting", "1.5"]) == 2
+    assert main(base + ["--rho0", "1.0"]) == 2 and main(base + ["--switch-rate", "0.01"]) == 2
+    assert main(base + ["--obs-sigma", "-1"]) == 2 and main(base + ["--obs-sigma", "inf"]) == 2

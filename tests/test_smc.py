@@ -196,7 +196,10 @@ def test_filter_rho_follows_what_the_observed_pred_does(stream, ft_routes, follo
     for k in range(4):
         r = f.step(one, 0, ego_plan=scenes.ego_xy[w, H:])
         means.append(r.rho_mean)
-        opt1, surv1 = f._previous
+        rat, lrn = f._previous
+        s1, d1 = rat.densities[0].mean_sd[0]
+        opt1 = rat.paths[0].to_cartesian(np.array([s1]), np.array([d1]))[0][0]
+        surv1 = lrn.xy[:, 0]
         far = surv1[np.argmax(np.hypot(*(surv1 - opt1).T))]
         nxt = scenes.take(np.array([w]))
         # shift the history by one step and put the chosen point at t0
@@ -206,6 +209,7 @@ def test_filter_rho_follows_what_the_observed_pred_does(stream, ft_routes, follo
         nxt.arrays["ego_xy"][0, H - 1] = scenes.ego_xy[w, H]
         one = nxt
     assert np.isclose(f.ratio.p.sum(), 1.0)
+    means.append(f.ratio.p_rational_now)
     if follow == "optimum":
         assert means[-1] > means[1] and means[-1] > 0.5
     else:
@@ -241,8 +245,9 @@ def test_update_waits_for_both_vehicles_and_resets_on_a_new_pair(stream, ft_rout
     assert r2 is not None and r2.ratio_updated
     # a new pair starts from the prior, with no optimum or samples of the old one
     f.track(int(a["ego_id"][w]), int(a["pred_id"][w]))
-    assert f._previous is None and f.last is None and f.ratio.mean == pytest.approx(0.5)
-    assert first_mean == pytest.approx(0.5)
+    prior_mean = float(np.sum(f.ratio.rho * f.ratio.p0.sum(-1)))
+    assert f._previous is None and f.last is None and f.ratio.mean == pytest.approx(prior_mean)
+    assert first_mean == pytest.approx(prior_mean)
 
 
 def test_a_bad_plan_is_refused_or_flagged(stream, ft_routes):
@@ -257,23 +262,46 @@ def test_a_bad_plan_is_refused_or_flagged(stream, ft_routes):
         _filter(stream, ft_routes, temperature=0.0)
 
 
-def test_paper_weighting_is_exp_minus_cost_and_tempered_scales_it_by_rho(stream, ft_routes):
-    c_kept, c_opt = np.array([1.0, 3.0, np.inf]), 0.5
-    for r, rho in ((0.0, 0.0), (1.0, 0.5), (3.0, 0.75)):
-        paper = _filter(stream, ft_routes, ratio=FixedRatio(r), weighting="paper")._log_weights(c_kept, c_opt, 2)
-        temp = _filter(stream, ft_routes, ratio=FixedRatio(r))._log_weights(c_kept, c_opt, 2)
-        np.testing.assert_array_equal(paper, [-1.0, -3.0, -np.inf, -0.5, -0.5])
-        np.testing.assert_array_equal(temp, [-rho * 1.0, -rho * 3.0, -np.inf, -rho * 0.5, -rho * 0.5])
+def test_weights_are_target_over_proposal_per_component(stream, ft_routes):
+    """'mixture': a learned sample carries (1 - pi)/N_s exp(-dC_safe), a rational draw pi/N_R;
+    'paper': exp(-C) on every particle times the same masses; 'copies': the masses alone."""
+    scenes, ws, _, _ = stream
+    w, H = ws[0], scenes.n_hist
+    one = scenes.take(np.array([w]))
+    plan = scenes.ego_xy[w, H:]
+    f = _filter(stream, ft_routes, ratio=FixedRatio(1.0))
+    m = f.model
+    lrn = m.learned(one, plan, f.torch_generator)
+    rat = m.rational(one, lrn.plan, lrn.route, lrn.batch.route_probs[0, 0])
+    xy_r, which = m.draw_rational(rat, 7, np.random.default_rng(0))
+    n_k = len(lrn.keep)
+    for share in (0.2, 0.5, 0.8):
+        lw = m.log_weights(lrn, rat, xy_r, which, share)
+        c_l = m.mpc.state_costs(lrn.s, lrn.d, rat.problem, terms="safety")
+        c_r = m._rational_costs(rat, xy_r, which, "safety")
+        ref = min(c_l.min(), c_r.min())
+        np.testing.assert_allclose(lw[:n_k], -(c_l - ref) + np.log((1 - share) / n_k), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(lw[n_k:], np.log(share / 7), rtol=1e-12)
+    for kind in ("paper", "copies"):
+        mk = _filter(stream, ft_routes, weighting=kind).model
+        lw = mk.log_weights(lrn, rat, xy_r, which, 0.5)
+        c_l = mk.mpc.state_costs(lrn.s, lrn.d, rat.problem) if kind == "paper" else np.zeros(n_k)
+        np.testing.assert_allclose(lw[:n_k], -c_l + np.log(0.5 / n_k), rtol=1e-10)
+    # no rational component (pi = 0): the CVAE's conditional as it is
+    np.testing.assert_array_equal(m.log_weights(lrn, rat, xy_r[:0], which[:0], 0.0), 0.0)
     with pytest.raises(ValueError, match="weighting"):
         _filter(stream, ft_routes, weighting="uniform")
 
 
-def test_the_observation_covariance_widens_the_rho_kernel(stream, ft_routes):
-    f = _filter(stream, ft_routes, obs_sigma_m=0.02)
-    obs, centre = np.zeros(2), np.array([[0.1, 0.0]])
-    tight = f._kernel(obs, centre)
+def test_the_observation_covariance_widens_both_densities(stream, ft_routes):
+    from particlepred.smc.densities import LearnedDensity
+
+    f = _filter(stream, ft_routes, obs_sigma_m=0.0)
+    lrn = LearnedDensity(np.array([[[0.1, 0.0]]]), np.array([1.0]), 0.02)
+    rat = LearnedDensity(np.array([[[0.0, 0.0]]]), np.array([1.0]), 0.01)
+    tight = f.model.score((rat, lrn), np.zeros(2))
+    wide = f.model.score((rat, lrn), np.zeros(2), obs_cov=0.05**2 * np.eye(2))
     s2 = 0.02**2 + 0.05**2
-    wide = f._kernel(obs, centre, obs_cov=0.05**2 * np.eye(2))
-    assert wide == pytest.approx(np.exp(-0.5 * 0.01 / s2) / (2 * np.pi * s2), rel=1e-12)
-    assert tight == pytest.approx(np.exp(-0.5 * 0.01 / 0.02**2) / (2 * np.pi * 0.02**2), rel=1e-12)
-    assert wide > tight  # 5 sigma away without the tracker's covariance, under 2 with it
+    assert wide[1] == pytest.approx(-0.5 * 0.01 / s2 - np.log(2 * np.pi * s2), rel=1e-12)
+    assert tight[1] == pytest.approx(-0.5 * 0.01 / 0.02**2 - np.log(2 * np.pi * 0.02**2), rel=1e-12)
+    assert wide[1] > tight[1] and wide[0] < tight[0]  # the far one gains, the centred one loses its peak

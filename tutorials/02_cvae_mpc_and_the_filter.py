@@ -10,8 +10,8 @@ import torch
 
 from particlepred.geometry.routeset import RouteSet
 from particlepred.learning.predictor import CVAEPredictor
-from particlepred.planning.demos import problems
 from particlepred.planning.irl import CostModel
+from particlepred.planning.density import RationalDensity
 from particlepred.planning.mpc import MPC
 from particlepred.resources import data_dir, models_dir, routeset_path
 from particlepred.scenes.build import build_scenes
@@ -38,10 +38,19 @@ print(f"pred: error of the mean of 100 samples at 1 s {err[-1]:.2f} m; samples {
 # The ego's recorded future plays the ego's plan.
 
 # %%
-(p,), (u_true,) = problems(scenes, routes, windows=[w])
+(p,), (u_true,) = cost.problems(scenes, routes, windows=[w])
 mpc = MPC(cost)
 opt = mpc.optimum(p)
 print(f"C(optimum) = {opt.cost:.2f} <= C(recorded) = {mpc.true_cost(u_true, p):.2f}; fallback: {opt.fallback}")
+
+# %% [markdown]
+# The rational hypothesis is a distribution, not one trajectory: the max-ent model expanded at
+# the optimum, u ~ N(u*, H⁻¹), pushed through the linear rollout.
+
+# %%
+dens = RationalDensity.at_optimum(mpc, p, opt)
+_, draws, clipped = dens.sample(200, np.random.default_rng(0))
+print(f"rational draws {draws.shape}; spread at 1 s {np.sqrt(np.trace(dens.cov_sd[-1])):.2f} m; clipped {clipped:.3f}")
 
 # %% [markdown]
 # ## Algorithm 1, streamed along the pair

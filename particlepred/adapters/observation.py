@@ -75,7 +75,7 @@ def from_interaction_row(row):
     )
 
 
-# State layout of particlepred's constant-acceleration KF (particlepred.evaluation.baselines):
+# State layout of particlepred's constant-acceleration KF (particlepred.kinematics):
 # (x, vx, ax, y, vy, ay).
 _POS, _VEL = (0, 3), (1, 4)
 

@@ -59,6 +59,16 @@ def build_parser():
     p.add_argument("--json", help="write the fit report here")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--stride", type=_int_at_least(1), default=3, help="use every n-th window (they overlap)")
+    p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="planning horizon, s (default 1)")
+    p.add_argument("--nominal", choices=["kf", "frenet"], default=None,
+                   help="state-keeping future the controls deviate from (default: kf at 1 s, frenet at 3 s)")
+    p.add_argument("--v-des", choices=["hist_max", "hist_mean", "current"], default=None,
+                   help="the driver's desired speed from its history (default: current at 1 s, hist_max at 3 s)")
+    p.add_argument("--features", default=None,
+                   help="comma-separated feature names (default: all of particlepred.planning.features.ALL_FEATURES)")
+    p.add_argument("--interaction-from", default=None,
+                   help="fix the interaction's per-step weight to that of this cost file (e.g. the 3 s cost) "
+                        "instead of fitting it")
     p.set_defaults(func=cmd_fit_irl)
 
     p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
@@ -79,8 +89,8 @@ def build_parser():
                    help="score on histories as a KF tracker on positions with this noise (m) delivers them")
     p.add_argument("--filter-particles", type=_int_at_least(10), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
-    p.add_argument("--obs-sigma", type=float, default=0.02,
-                   help="with --filter: the rho likelihood kernel width, m (the JSON reports its log evidence)")
+    p.add_argument("--obs-sigma", type=float, default=None,
+                   help="with --filter: observation noise floor, m (default: fitted)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")
@@ -93,10 +103,19 @@ def build_parser():
     p.add_argument("--seed", type=_int_at_least(0), default=0)
     p.add_argument("--json", help="per-step history")
     p.add_argument("--figure", help="PNG of the rho posterior along the stream")
-    p.add_argument("--forgetting", type=float, default=0.02, help="rho posterior forgetting rate per step, in [0, 1)")
-    p.add_argument("--obs-sigma", type=float, default=0.02, help="rho likelihood kernel width, m")
-    p.add_argument("--weighting", choices=["tempered", "paper"], default="tempered",
-                   help="particle weights exp(-rho C) (default) or the paper's exp(-C)")
+    p.add_argument("--forgetting", type=float, default=0.0,
+                   help="forgetting of the propensity rho toward its prior per step, in [0, 1) (default 0)")
+    p.add_argument("--obs-sigma", type=float, default=None,
+                   help="observation noise floor added to each observation's covariance, m (default: fitted)")
+    p.add_argument("--rho0", type=float, default=None, help="prior mean of rho, in (0, 1) (default: fitted)")
+    p.add_argument("--switch-rate", type=float, default=None,
+                   help="mode switches per second, >= 0.05 (default: fitted)")
+    p.add_argument("--weighting", choices=["mixture", "paper", "tempered", "copies"], default="mixture",
+                   help="particle weights (default: target over proposal of the stated mixture)")
+    p.add_argument("--pred-follows", choices=["recorded", "rational", "learned", "switch"], default="recorded",
+                   help="closed loop: draw the pred's next observed position from this hypothesis")
+    p.add_argument("--switch-every", type=_int_at_least(1), default=10,
+                   help="with --pred-follows switch: steps per hypothesis, starting rational")
     p.set_defaults(func=cmd_stream)
 
     from particlepred.experiments.commands import add_parsers

@@ -73,8 +73,14 @@ def cmd_evaluate(args):
             f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s "
             f"(pass --horizon {pred.n_future * 0.2:g})"
         )
-    if args.irl and pred.n_future != 5:
-        raise ParticlepredError("the MPC runs on the 1 s horizon its cost was fitted for (--horizon 1)")
+    cost_model = None
+    if args.irl:
+        from particlepred.planning.irl import CostModel
+
+        cost_model = CostModel.load(args.irl)
+        if cost_model.n_steps != pred.n_future:
+            raise ParticlepredError(f"{args.irl}: the cost plans {cost_model.n_steps * cost_model.dt:g} s, the model "
+                                    f"predicts {pred.n_future * 0.2:g} s; pass the cost fitted for --horizon {horizon:g}")
     if args.filter and not args.irl:
         raise ParticlepredError("--filter needs the IRL cost: add --irl")
     if args.card and args.tracker_noise:
@@ -98,20 +104,23 @@ def cmd_evaluate(args):
                   tracker_noise_m=args.tracker_noise)
     if args.irl:
         from particlepred.evaluation.planning_eval import evaluate_mpc
-        from particlepred.planning.irl import CostModel
         from particlepred.viz import plot_cost_check
 
         # the pred's path is the route posterior's choice, as for the CVAE
-        planning = evaluate_mpc(CostModel.load(args.irl), scenes, rs, routes=samples["routes"][:, 0], examples=3)
+        planning = evaluate_mpc(cost_model, scenes, rs, routes=samples["routes"][:, 0], examples=3)
         result["methods"]["mpc"] = planning["method"]
         result["cost_check"] = planning["cost_check"]
+        result["rational_density"] = planning["density"]
+        from particlepred.planning.fit import references
+
+        # the demonstrations' future positions on their driven routes, per demonstration
+        result["irl_loglik"] = references(cost_model, scenes, rs)
         if args.cost_figure and planning["examples"]:
             save_figure(plot_cost_check(scenes, planning["examples"]), args.cost_figure)
     if args.filter:
         from particlepred.evaluation.filter_eval import evaluate_filter
-        from particlepred.planning.irl import CostModel
 
-        fe = evaluate_filter(pred, CostModel.load(args.irl), scenes, rs, n_particles=args.filter_particles, seed=args.seed,
+        fe = evaluate_filter(pred, cost_model, scenes, rs, n_particles=args.filter_particles, seed=args.seed,
                              pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma)
         result["methods"]["filter"], result["methods"]["filter_learned_only"] = fe["filter"], fe["learned"]
         result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"], "obs_sigma_m": args.obs_sigma,
@@ -145,8 +154,17 @@ def cmd_evaluate(args):
 
 def cmd_fit_irl(args):
     from particlepred.io import scenario_paths, select_files
+    from particlepred.planning.features import ALL_FEATURES
     from particlepred.planning.fit import fit_irl
 
+    three = args.horizon == 3.0
+    nominal = args.nominal or ("frenet" if three else "kf")
+    v_des = args.v_des or ("hist_max" if three else "current")
+    names = ALL_FEATURES if args.features is None else tuple(k.strip() for k in args.features.split(","))
+    bad = [k for k in names if k not in ALL_FEATURES]
+    if bad or not names:
+        raise ParticlepredError(f"--features: unknown {bad}; choose from {', '.join(ALL_FEATURES)}")
+    n_steps = int(round(args.horizon / 0.2))
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
@@ -154,13 +172,21 @@ def cmd_fit_irl(args):
     train_f, held_f = files[:-n_held], files[-n_held:]
     if not train_f:
         raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
-    tr, he = _scenes_for(train_f, rs, 5), _scenes_for(held_f, rs, 5)
-    model = fit_irl(tr, he, rs, stride=args.stride)
+    tr, he = _scenes_for(train_f, rs, n_steps), _scenes_for(held_f, rs, n_steps)
+    w_int = None
+    if args.interaction_from:
+        from particlepred.planning.irl import CostModel
+
+        w_int = CostModel.load(args.interaction_from).weight("interaction")
+    model = fit_irl(tr, he, rs, names=names, n_steps=n_steps, nominal=nominal, v_des=v_des, stride=args.stride,
+                    interaction_weight=w_int)
+    if args.interaction_from:
+        model.meta["interaction_fixed_from"] = f"{args.interaction_from} ({model.meta['interaction_fixed_from']})"
     model.meta.update(scenario=args.scenario, train_files=[os.path.basename(f)[:-4] for f in train_f],
                       heldout_files=[os.path.basename(f)[:-4] for f in held_f], command="particlepred " + " ".join(args.argv))
     model.save(args.out)
-    out = {"theta": dict(zip(__import__("particlepred.planning.features", fromlist=["FEATURES"]).FEATURES,
-                             map(float, model.theta))), "scales": model.scales.tolist(), "v_limit": model.v_limit, **model.meta}
+    out = {"theta": dict(zip(model.names, map(float, model.theta))), "scales": dict(zip(model.names, model.scales.tolist())),
+           "n_steps": model.n_steps, "nominal": model.nominal, "v_des": model.v_des, **model.meta}
     if args.json:
         write_json(out, args.json)
     print(f"theta {out['theta']}; held-out log-lik {model.meta['heldout_loglik']:.3f} "

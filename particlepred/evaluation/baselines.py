@@ -1,17 +1,14 @@
 """Point-prediction baselines: constant velocity, and filterpy's constant-acceleration KF.
 
-The KF baseline is filterpy's :class:`~filterpy.kalman.KalmanFilter` with a constant-acceleration
-model per axis. All windows share the matrices, the initial covariance and the measurement
-times, so they share the gain sequence too: filterpy runs once to produce it, and the same
-predict/update equations are then applied to every window at once (``test_baselines`` checks
-the result against a plain per-window filterpy loop).
+The KF baseline is :func:`particlepred.kinematics.kf_ca`, the same filter the learned model's
+prior and the planning model's nominal trajectory use (re-exported here).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+
+from particlepred.kinematics import KFConfig, kf_ca, kf_gains, kf_state, tune_kf  # noqa: F401  (re-exported)
 
 
 def constant_velocity(xy_now, v_now, n_future, dt=0.2):
@@ -20,103 +17,3 @@ def constant_velocity(xy_now, v_now, n_future, dt=0.2):
     return xy_now[:, None, :] + v_now[:, None, :] * t[None, :, None]
 
 
-@dataclass(frozen=True)
-class KFConfig:
-    """Noise of the constant-acceleration KF: white-noise jerk ``q`` (m^2/s^5), position noise ``r`` (m)."""
-
-    q: float = 1.0
-    r: float = 0.05
-    p_vel: float = 1.0
-    p_acc: float = 4.0
-    dt: float = 0.2
-
-
-def _kalman(cfg):
-    from filterpy.common import Q_discrete_white_noise
-    from filterpy.kalman import KalmanFilter
-
-    kf = KalmanFilter(dim_x=6, dim_z=2)
-    f1 = np.array([[1.0, cfg.dt, 0.5 * cfg.dt**2], [0.0, 1.0, cfg.dt], [0.0, 0.0, 1.0]])
-    kf.F = np.kron(np.eye(2), f1)  # state (x, vx, ax, y, vy, ay)
-    kf.H = np.zeros((2, 6))
-    kf.H[0, 0] = kf.H[1, 3] = 1.0
-    kf.Q = Q_discrete_white_noise(dim=3, dt=cfg.dt, var=cfg.q, block_size=2)
-    kf.R = np.eye(2) * cfg.r**2
-    kf.P = np.diag([cfg.r**2, cfg.p_vel, cfg.p_acc] * 2)
-    return kf
-
-
-def kf_gains(cfg, n_obs):
-    """Gain after each of ``n_obs`` updates (the first observation initialises the state)."""
-    kf = _kalman(cfg)
-    gains = []
-    for k in range(1, n_obs):
-        kf.predict()
-        kf.update(np.zeros(2))
-        gains.append(kf.K.copy())
-    return kf, gains
-
-
-_GAINS = {}
-
-
-def _cached_gains(cfg, n_obs):
-    # the gains depend on (cfg, n_obs) only: the filter asks for the same ones every step
-    key = (cfg, n_obs)
-    if key not in _GAINS:
-        kf, gains = kf_gains(cfg, n_obs)
-        _GAINS[key] = (kf.F.copy(), kf.H.copy(), [g.copy() for g in gains])
-    return _GAINS[key]
-
-
-def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig()):
-    """Filter each history with the CA Kalman filter and extrapolate it.
-
-    Parameters
-    ----------
-    hist_xy : ndarray, shape (W, H, 2)
-    v_first : ndarray, shape (W, 2)
-        Velocity at the first history point (initial state; acceleration starts at 0).
-    n_future : int
-
-    Returns
-    -------
-    ndarray, shape (W, F, 2)
-
-    Examples
-    --------
-    >>> t = 0.2 * np.arange(6)
-    >>> hist = np.stack([np.column_stack([3 * t, 0 * t])])
-    >>> out = kf_ca(hist, np.array([[3.0, 0.0]]), 5)  # 3 m/s for 1 s, then 1 s more
-    >>> np.round(out[0, -1], 2).tolist()
-    [6.0, 0.0]
-    """
-    W, H, _ = hist_xy.shape
-    F, Hm, gains = _cached_gains(cfg, H)
-    x = np.zeros((W, 6))
-    x[:, 0], x[:, 3] = hist_xy[:, 0, 0], hist_xy[:, 0, 1]
-    x[:, 1], x[:, 4] = v_first[:, 0], v_first[:, 1]
-    for k in range(1, H):
-        x = x @ F.T
-        x = x + (hist_xy[:, k] - x @ Hm.T) @ gains[k - 1].T
-    out = np.empty((W, n_future, 2))
-    for k in range(n_future):
-        x = x @ F.T
-        out[:, k] = x @ Hm.T
-    return out
-
-
-def tune_kf(hist_xy, v_first, fut_xy, grid_q=(0.3, 1.0, 3.0, 10.0, 30.0, 100.0), grid_r=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2)):
-    """Grid search of (q, r) minimising the mean squared error over the future steps.
-
-    Tune on training windows only. Returns the best :class:`KFConfig` and the grid of errors.
-    """
-    best, table = None, {}
-    for q in grid_q:
-        for r in grid_r:
-            cfg = KFConfig(q=q, r=r)
-            err = np.mean(np.sum((kf_ca(hist_xy, v_first, fut_xy.shape[1], cfg) - fut_xy) ** 2, axis=-1))
-            table[(q, r)] = float(err)
-            if best is None or err < table[(best.q, best.r)]:
-                best = cfg
-    return best, table

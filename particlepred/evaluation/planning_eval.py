@@ -1,21 +1,26 @@
-"""The planning model on held-out windows: MPC as a point predictor, and the cost check (Sec. IV-C-2).
+"""The planning model on held-out windows: MPC as a point predictor, its Laplace density's
+calibration, and the cost check (Sec. IV-C-2).
 
 For every window the MPC optimum of the pred is computed given the ego's recorded future (the
-ego's "plan"). The cost check compares C(optimum), C(ground truth) and C of irrational
-trajectories: a family of constant-acceleration futures (-4 ... +4 m/s², lateral speed -1/0/1 m/s),
-of which those whose three-circle footprints overlap the ego's are the colliding ones.
+ego's "plan"). The rational density N(u*, H⁻¹) (:mod:`~particlepred.planning.density`) is scored
+by the coverage of its 50 % and 90 % regions per step: the share of recorded futures, moved to
+the path frame, inside the Gaussian's ellipses in (s, d). The cost check compares C(optimum),
+C(ground truth) and C of irrational trajectories: a family of constant-acceleration futures
+(-4 ... +4 m/s², lateral speed -1/0/1 m/s), of which those whose three-circle footprints
+overlap the ego's are the colliding ones.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from particlepred.evaluation.metrics import path_heading, rmse_table, step_errors
 from particlepred.geometry.footprint import overlaps
-from particlepred.planning.demos import problems
-from particlepred.planning.features import _path_point, rollout
-from particlepred.planning.mpc import MPC
+from particlepred.planning.density import RationalDensity
+from particlepred.planning.features import rollout
+from particlepred.planning.mpc import MPC, path_xy
+
+CHI2_2 = {0.5: 1.3862943611198906, 0.9: 4.605170185988091}  # chi-square quantiles, 2 degrees of freedom
 
 # Irrational candidates: constant acceleration from hard braking to hard acceleration (beyond
 # the MPC's limit: irrational drivers need not respect it), with the lateral speed at -1, 0, 1.
@@ -47,10 +52,16 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
         ``examples``.
     """
     a, H = scenes.arrays, scenes.n_hist
-    F = a["pred_xy"].shape[1] - H
-    mpc = MPC(cost_model, n_steps=F)
-    P, U = problems(scenes, routeset, routes=routes)
+    F = cost_model.n_steps
+    if a["pred_xy"].shape[1] - H < F:
+        raise ValueError(f"the scenes hold {a['pred_xy'].shape[1] - H} future steps; the cost plans {F}")
+    mpc = MPC(cost_model)
+    P, U = cost_model.problems(scenes, routeset, routes=routes)
     opt_xy, times, coll, le, fallbacks = [], [], [], [], 0
+    inside = {q: np.zeros((len(P), F), bool) for q in CHI2_2}
+    clipped = []
+    rng = np.random.default_rng(0)
+    t = cost_model.dt * np.arange(1, F + 1)
     pairs_ok, pairs_n, windows_with_coll, win_ok = 0, 0, 0, 0
     kept = []
     for w, (p, u_gt) in enumerate(zip(P, U)):
@@ -61,15 +72,24 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
         args = (a["pred_xy"][w, H - 1], a["pred_psi"][w, H - 1], a["pred_dims"][w],
                 a["ego_xy"][w, H : H + F], a["ego_xy"][w, H - 1], a["ego_psi"][w, H - 1], a["ego_dims"][w])
         coll.append(_collides(r.xy, *args))
+        dens = RationalDensity.at_optimum(mpc, p, r)
+        clipped.append(dens.sample(200, rng)[2])
+        _, s_gt, d_gt = rollout(u_gt, p)  # the recorded future on the route used
+        res = np.stack([s_gt, d_gt], -1) - dens.mean_sd
+        m2 = np.einsum("ti,tij,tj->t", res, np.linalg.inv(dens.cov_sd), res)
+        for q, c in CHI2_2.items():
+            inside[q][w] = m2 <= c
         c_gt = mpc.true_cost(u_gt, p)
         le.append(r.cost <= c_gt + 1e-9)
-        fam = np.stack([np.stack([np.full(F, acc), np.full(F, lat)], -1) for acc, lat in FAMILY])
-        v, s, d = rollout(torch.as_tensor(fam), p)
-        fam_xy = _path_point(p, s, d).numpy()
-        bad = [k for k in range(len(FAMILY)) if (v[k] >= 0).all() and _collides(fam_xy[k], *args)]
+        # the family: constant absolute acceleration and lateral speed from the current state
+        s_f = p.s0 + p.v0 * t + 0.5 * FAMILY[:, :1] * t**2
+        d_f = p.d0 + FAMILY[:, 1:] * t
+        v_f = p.v0 + FAMILY[:, :1] * t
+        fam_xy = path_xy(p, s_f, d_f)
+        bad = [k for k in range(len(FAMILY)) if (v_f[k] >= 0).all() and _collides(fam_xy[k], *args)]
         if bad:
             windows_with_coll += 1
-            costs = [mpc.true_cost(fam[k], p) for k in bad]
+            costs = mpc.state_costs(s_f[bad], d_f[bad], p).tolist()
             pairs_n += len(bad)
             pairs_ok += sum(c_gt < c for c in costs)
             win_ok += c_gt < min(costs)
@@ -93,6 +113,12 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
             "median_solve_ms": float(1e3 * np.median(times)),
             "p90_solve_ms": float(1e3 * np.percentile(times, 90)),
             "fallbacks": int(fallbacks),
+        },
+        "density": {
+            "coverage50": inside[0.5].mean(0).tolist(),
+            "coverage90": inside[0.9].mean(0).tolist(),
+            "clipped_share": float(np.mean(clipped)),
+            "region": "ellipses of the Gaussian in (s, d) on the route used, per step",
         },
         "examples": kept,
     }

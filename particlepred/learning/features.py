@@ -8,7 +8,7 @@ For each window the pair frame is chosen first:
   meet, so nothing from the future is used.
 
 The kinematic prior is filterpy's constant-acceleration Kalman filter run over the history and
-extrapolated (:func:`particlepred.evaluation.baselines.kf_ca`), expressed in the frame. On the
+extrapolated (:func:`particlepred.kinematics.kf_ca`), expressed in the frame. On the
 validation recordings it is far closer to the truth than constant acceleration along the
 reference path (1 s RMSE 0.24 / 0.25 m against 0.43 / 0.58 m for ego / pred): the vehicles'
 own paths are smoother than any shared reference path, so CA in (s, d) inherits the path's
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from particlepred.evaluation.baselines import KFConfig, kf_ca
+from particlepred.kinematics import KFConfig, kf_ca
 from particlepred.geometry.route_posterior import route_posterior
 
 ROLES = ("pred", "ego")

@@ -15,7 +15,7 @@ import torch
 
 from particlepred._atomic import atomic_path
 from particlepred.errors import DataError
-from particlepred.evaluation.baselines import KFConfig
+from particlepred.kinematics import KFConfig
 from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.features import ROLES, build_batch
 

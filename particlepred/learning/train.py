@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from particlepred.evaluation.baselines import tune_kf
+from particlepred.kinematics import tune_kf
 from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.features import ROLES, build_batch
 from particlepred.learning.predictor import CVAEPredictor

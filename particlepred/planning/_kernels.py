@@ -1,10 +1,22 @@
-"""numba kernel of the MPC's inner loop: C(u) and ∂(interaction)/∂u for one control sequence.
+"""numba kernels of the interaction feature: its value per step, and its exact gradient and
+Hessian with respect to the path coordinates (s, d), on the path's piecewise-linear
+interpolation (:meth:`particlepred.geometry.refpath.ReferencePath.to_cartesian` inside the
+path; beyond its ends the end segments are extended, heading included).
 
-The same arithmetic as :func:`particlepred.planning.fastcost.control_cost` and torch
-autograd of the interaction term (``tests/test_fastcost.py`` checks both), fused into one
-pass over the F steps: the SCP evaluates it once per
-iteration, where the numpy version's dozens of small array calls cost ~100 µs. Imported lazily
-by the MPC, so ``import particlepred`` never pays numba's start-up.
+The two vehicles are their three-circle footprints (:mod:`particlepred.geometry.footprint`):
+the pred's circles sit at offsets c ∈ {−L/3, 0, L/3} along the path's heading θ(s), the ego's
+are given per step. Two features come from the same pass over the 3 × 3 circle pairs, with
+γ_ij = ‖p_i − e_j‖ − r_sum the gap of a pair:
+
+- interaction, φ_t = Σ_{i,j} exp(−γ_ij / g): a smooth soft-min of the footprint gap, near 1
+  when two circles touch, ~0 apart;
+- collision, ψ_t = Σ_{i,j} b(γ_ij)², b(γ) = ε·log(1 + exp(−γ/ε)) with ε = 5 cm: the squared
+  penetration depth, smoothed (~0 while the footprints are apart).
+ With p_i(s, d) = P_k + q·seg + d·n(θ)
++ c_i·t(θ), θ = θ_k + q·Δθ, q = (s − S_k) / h and κ = Δθ / h, the chain rule needs
+∂p/∂s = seg/h + κ(−d·t + c·n), ∂p/∂d = n, ∂²p/∂s² = κ²(−d·n − c·t), ∂²p/∂s∂d = −κ·t.
+``tests/test_fastcost.py`` checks them against torch autograd. Imported lazily, so
+``import particlepred`` never pays numba's start-up.
 """
 
 import math
@@ -13,76 +25,97 @@ import numpy as np
 from numba import njit
 
 
+EPS = 0.05  # m, the smoothing of the penetration depth
+
+
 @njit(cache=True)
-def cost_and_grad(u, s0, v0, d0, a0, dt, S, P, TH, ego, r_sum, w, v_limit, gap_scale):
-    """(C(u), ∂ interaction / ∂u (F, 2)) for controls ``u`` (F, 2)."""
-    F = u.shape[0]
+def _pair_terms(gap, gap_scale):
+    """(φ, ∂φ/∂γ, ∂²φ/∂γ²) of the interaction and of the collision feature for one gap γ."""
+    f = math.exp(-gap / gap_scale)
+    z = -gap / EPS
+    if z > 30.0:
+        b, sg = -gap, 1.0
+    else:
+        b, sg = EPS * math.log1p(math.exp(z)), 1.0 / (1.0 + math.exp(-z))
+    # b' = -σ, b'' = σ(1 - σ)/ε
+    return f, -f / gap_scale, f / (gap_scale * gap_scale), b * b, -2.0 * b * sg, 2.0 * sg * sg + 2.0 * b * sg * (1.0 - sg) / EPS
+
+
+@njit(cache=True)
+def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
+    """Per step, for the interaction (index 0) and the collision feature (index 1): the values
+    (F, 2), gradients in (s_t, d_t) (F, 2, 2) and Hessians (F, 2, 2, 2) for one future.
+
+    ``offsets`` (I,): the pred's circle offsets along its heading; ``ego`` (F, J, 2): the ego's
+    circle centres per step.
+    """
+    F = s.shape[0]
     M = S.shape[0]
-    gs = np.zeros(F)
-    gd = np.zeros(F)
-    c = 0.0
-    v, s, d, a_prev = v0, s0, d0, a0
+    phi = np.zeros((F, 2))
+    g = np.zeros((F, 2, 2))
+    h = np.zeros((F, 2, 2, 2))
     for t in range(F):
-        a = u[t, 0]
-        v = v + dt * a
-        s = s + dt * v
-        d = d + dt * u[t, 1]
-        i = np.searchsorted(S, s) - 1
+        i = np.searchsorted(S, s[t]) - 1
         i = min(max(i, 0), M - 2)
-        h = S[i + 1] - S[i]
-        q = (s - S[i]) / h
-        dth = TH[i + 1] - TH[i]
-        ang = TH[i] + q * dth
-        nx, ny = -math.sin(ang), math.cos(ang)
-        segx, segy = P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1]
-        x = P[i, 0] + q * segx + d * nx
-        y = P[i, 1] + q * segy + d * ny
-        dx, dy = x - ego[t, 0], y - ego[t, 1]
-        dist = math.sqrt(dx * dx + dy * dy + 1e-9)
-        e = math.exp(-(dist - r_sum) / gap_scale)
-        c += (w[0] * e + w[1] * (v - v_limit) ** 2 + w[2] * a * a + w[3] * d * d + w[4] * (a - a_prev) ** 2)
-        a_prev = a
-        k = -w[0] * e / gap_scale / dist  # ∂cost/∂xy = k * (dx, dy)
-        # ∂xy/∂s = seg / h + d * dth / h * ∂n/∂ang, ∂n/∂ang = (-cos, -sin); ∂xy/∂d = n
-        dsx = segx / h + d * dth / h * (-math.cos(ang))
-        dsy = segy / h + d * dth / h * (-math.sin(ang))
-        gs[t] = k * (dx * dsx + dy * dsy)
-        gd[t] = k * (dx * nx + dy * ny)
-    g = np.zeros((F, 2))
-    # ∂s_t/∂a_j = dt² (t - j + 1) for j <= t; ∂d_t/∂w_j = dt for j <= t
-    for j in range(F):
-        acc_a = 0.0
-        acc_w = 0.0
-        for t in range(j, F):
-            acc_a += dt * dt * (t - j + 1) * gs[t]
-            acc_w += dt * gd[t]
-        g[j, 0] = acc_a
-        g[j, 1] = acc_w
-    return c, g
+        hh = S[i + 1] - S[i]
+        q = (s[t] - S[i]) / hh
+        k = (TH[i + 1] - TH[i]) / hh  # dθ/ds on this segment
+        ang = TH[i] + q * (TH[i + 1] - TH[i])
+        tx, ty = math.cos(ang), math.sin(ang)
+        nx, ny = -ty, tx
+        bx = P[i, 0] + q * (P[i + 1, 0] - P[i, 0]) + d[t] * nx
+        by = P[i, 1] + q * (P[i + 1, 1] - P[i, 1]) + d[t] * ny
+        for c in offsets:
+            px, py = bx + c * tx, by + c * ty
+            jsx = (P[i + 1, 0] - P[i, 0]) / hh + k * (-d[t] * tx + c * nx)
+            jsy = (P[i + 1, 1] - P[i, 1]) / hh + k * (-d[t] * ty + c * ny)
+            sssx, sssy = k * k * (-d[t] * nx - c * tx), k * k * (-d[t] * ny - c * ty)  # ∂²p/∂s²
+            ssdx, ssdy = -k * tx, -k * ty  # ∂²p/∂s∂d
+            for j in range(ego.shape[1]):
+                dx, dy = px - ego[t, j, 0], py - ego[t, j, 1]
+                dist = math.sqrt(dx * dx + dy * dy + 1e-9)
+                ux, uy = dx / dist, dy / dist  # ∂γ/∂p
+                terms = _pair_terms(dist - r_sum, gap_scale)
+                for m in range(2):
+                    v, v1, v2 = terms[3 * m], terms[3 * m + 1], terms[3 * m + 2]
+                    phi[t, m] += v
+                    gx, gy = v1 * ux, v1 * uy  # ∂φ/∂p
+                    # ∂²φ/∂p² = v2 uuᵀ + v1 (I − uuᵀ) / dist
+                    a0 = v1 / dist
+                    hxx, hxy, hyy = v2 * ux * ux + a0 * (1 - ux * ux), (v2 - a0) * ux * uy, v2 * uy * uy + a0 * (1 - uy * uy)
+                    g[t, m, 0] += gx * jsx + gy * jsy
+                    g[t, m, 1] += gx * nx + gy * ny
+                    ass = jsx * (hxx * jsx + hxy * jsy) + jsy * (hxy * jsx + hyy * jsy) + gx * sssx + gy * sssy
+                    asd = jsx * (hxx * nx + hxy * ny) + jsy * (hxy * nx + hyy * ny) + gx * ssdx + gy * ssdy
+                    add = nx * (hxx * nx + hxy * ny) + ny * (hxy * nx + hyy * ny)
+                    h[t, m, 0, 0] += ass
+                    h[t, m, 0, 1] += asd
+                    h[t, m, 1, 0] += asd
+                    h[t, m, 1, 1] += add
+    return phi, g, h
 
 
 @njit(cache=True)
-def state_costs(s, d, s0, v0, a0, dt, S, P, TH, ego, r_sum, w, v_limit, gap_scale):
-    """C of N futures given as absolute arc lengths and offsets (N, F) -> (N,)."""
+def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
+    """Σ_t of the interaction and the collision feature for N futures given as absolute arc
+    lengths and offsets (N, F) -> (N, 2)."""
     N, F = s.shape
     M = S.shape[0]
-    out = np.empty(N)
+    out = np.zeros((N, 2))
     for n in range(N):
-        c = 0.0
-        s_prev, v_prev, a_prev = s0, v0, a0
         for t in range(F):
-            v = (s[n, t] - s_prev) / dt
-            a = (v - v_prev) / dt
             i = np.searchsorted(S, s[n, t]) - 1
             i = min(max(i, 0), M - 2)
             q = (s[n, t] - S[i]) / (S[i + 1] - S[i])
             ang = TH[i] + q * (TH[i + 1] - TH[i])
-            x = P[i, 0] + q * (P[i + 1, 0] - P[i, 0]) - d[n, t] * math.sin(ang)
-            y = P[i, 1] + q * (P[i + 1, 1] - P[i, 1]) + d[n, t] * math.cos(ang)
-            dx, dy = x - ego[t, 0], y - ego[t, 1]
-            gap = math.sqrt(dx * dx + dy * dy + 1e-9) - r_sum
-            c += (w[0] * math.exp(-gap / gap_scale) + w[1] * (v - v_limit) ** 2 + w[2] * a * a
-                  + w[3] * d[n, t] ** 2 + w[4] * (a - a_prev) ** 2)
-            s_prev, v_prev, a_prev = s[n, t], v, a
-        out[n] = c
+            tx, ty = math.cos(ang), math.sin(ang)
+            bx = P[i, 0] + q * (P[i + 1, 0] - P[i, 0]) - d[n, t] * ty
+            by = P[i, 1] + q * (P[i + 1, 1] - P[i, 1]) + d[n, t] * tx
+            for c in offsets:
+                px, py = bx + c * tx, by + c * ty
+                for j in range(ego.shape[1]):
+                    dx, dy = px - ego[t, j, 0], py - ego[t, j, 1]
+                    terms = _pair_terms(math.sqrt(dx * dx + dy * dy + 1e-9) - r_sum, gap_scale)
+                    out[n, 0] += terms[0]
+                    out[n, 1] += terms[3]
     return out

@@ -1,8 +1,23 @@
 """Planning problems and demonstrations from scene windows.
 
-A demonstration is a pred vehicle's recorded future, as controls, given the ego's recorded
-future (the IRL demonstrations of the paper): the pred's path is its route, its state at t0
-comes from the last two history points.
+A demonstration is a pred vehicle's recorded future given the ego's recorded future (the IRL
+demonstrations of the paper). The pred's state at t0 is the constant-acceleration Kalman
+filter's over its 1 s history (the CVAE prior's, :mod:`particlepred.kinematics`), moved to its
+path's frame. Two nominal (state-keeping) futures are offered:
+
+- ``"kf"``: the KF's own constant-acceleration extrapolation in x, y, projected on the path.
+  It is exactly the KF-CA baseline, so a zero deviation loses nothing to the frame.
+- ``"frenet"``: constant acceleration along the path and constant lateral speed from the KF
+  state. Moving the KF's acceleration to the path frame keeps its tangential part only: the
+  normal part is mostly the centripetal v²κ of following the ring (about 3.8 m/s² at 8 m/s on
+  FT's ring), which the path's own curvature already produces.
+
+On the validation recordings (028–031) the KF-CA extrapolation misses the pred by 0.247 m at
+1 s and 4.53 m at 3 s, the Frenet one by 0.368 m and 2.61 m: the first persists the vehicle's
+own curvature, which is right for 1 s and wrong for 3 s, the second follows the road.
+
+The driver's desired speed ``v_des`` is estimated from its history (``"hist_max"``: the
+fastest of its speeds along the path over the 1 s history; ``"current"``: the KF's speed).
 """
 
 from __future__ import annotations
@@ -10,24 +25,55 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.geometry.footprint import circle_radius
+from particlepred.kinematics import KFConfig, kf_ca, kf_state
 from particlepred.planning.features import PlanProblem, controls_from_states
+
+NOMINALS = ("kf", "frenet")
+OFFSETS = np.array([-1.0, 0.0, 1.0])  # circle centres along the heading, in units of L/3 (geometry.footprint)
+V_DES_RULES = ("hist_max", "hist_mean", "current")
 
 
 def speed_limit(scenes, quantile=0.85):
-    """The ring's speed limit estimated from data: the 85th percentile of pred speeds.
-
-    The 85th-percentile speed is the traffic engineer's estimate of the speed most drivers
-    treat as the limit.
-    """
+    """The ring's speed limit estimated from data: the 85th percentile of pred speeds."""
     v = np.hypot(*scenes.arrays["pred_v"][:, scenes.n_hist - 1].T)
     return float(np.quantile(v, quantile))
 
 
-def problems(scenes, routeset, ego_xy=None, windows=None, routes=None):
+def ego_circles(plan, now, psi_now, length):
+    """The ego's three circle centres per planned step (F, 3, 2): headings from the plan's own
+    displacements, the current heading while it moves less than 5 cm a step."""
+    full = np.concatenate([np.asarray(now, dtype=np.float64)[None], plan], 0)
+    step = np.diff(full, axis=0)
+    head = np.empty(len(plan))
+    last = float(psi_now)
+    for t, (dx, dy) in enumerate(step):
+        if np.hypot(dx, dy) >= 0.05:
+            last = float(np.arctan2(dy, dx))
+        head[t] = last
+    u = np.stack([np.cos(head), np.sin(head)], -1)
+    return plan[:, None, :] + (length / 3.0) * OFFSETS[None, :, None] * u[:, None, :]
+
+
+def _desired_speed(rule, s_hist, v_kf, dt):
+    v_hist = np.diff(s_hist) / dt
+    if rule == "hist_max":
+        return float(max(v_hist.max(), v_kf))
+    if rule == "hist_mean":
+        return float(v_hist.mean())
+    return float(v_kf)
+
+
+def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", ego_xy=None, windows=None,
+             routes=None, n_future=None):
     """One :class:`PlanProblem` per window, and the recorded pred controls (W, F, 2).
 
     Parameters
     ----------
+    nominal : {"kf", "frenet"}
+        The state-keeping future the controls deviate from (see the module docstring).
+    kf : KFConfig
+        The pred's KF (the CVAE's pred prior, ``predictor.kf[0]``).
+    v_des : {"hist_max", "hist_mean", "current"}
     ego_xy : ndarray (W, F, 2), optional
         The ego plan; defaults to the ego's recorded future.
     windows : array of int, optional
@@ -35,22 +81,47 @@ def problems(scenes, routeset, ego_xy=None, windows=None, routes=None):
     routes : array of int, optional
         The pred's route per selected window (default: the route it drove; pass the route
         posterior's choice at evaluation).
+    n_future : int, optional
+        Steps to plan (default: the future the scenes hold, or the plan's length).
+
+    Returns
+    -------
+    problems : list of PlanProblem
+    demos : ndarray (W, F, 2)
+        The recorded future's controls (NaN where the scenes hold no future).
     """
+    if nominal not in NOMINALS or v_des not in V_DES_RULES:
+        raise ValueError(f"nominal must be one of {NOMINALS} and v_des one of {V_DES_RULES}")
     a, H = scenes.arrays, scenes.n_hist
     idx = np.arange(scenes.n_windows) if windows is None else np.asarray(windows)
-    F = a["pred_xy"].shape[1] - H
-    probs, demos = [], []
+    F = n_future or (a["pred_xy"].shape[1] - H if ego_xy is None else np.asarray(ego_xy).shape[1])
+    dt = scenes.meta.get("criteria", {}).get("dt", 0.2)
+    hist = a["pred_xy"][idx, :H]
+    x = kf_state(hist, a["pred_v"][idx, 0], kf)
+    ext = kf_ca(hist, a["pred_v"][idx, 0], F, kf) if nominal == "kf" else None
+    t = dt * np.arange(1, F + 1)
+    probs, demos = [], np.full((len(idx), F, 2), np.nan)
     for k, w in enumerate(idx):
         path = routeset.paths[int(a["pred_route"][w] if routes is None else routes[k])]
-        sd = np.stack(path.to_frenet(a["pred_xy"][w]), -1)  # absolute arc length
-        s_hist, d_hist = sd[:H, 0], sd[:H, 1]
-        dt = scenes.meta.get("criteria", {}).get("dt", 0.2)
-        v0 = (s_hist[-1] - s_hist[-2]) / dt
-        a0 = (v0 - (s_hist[-2] - s_hist[-3]) / dt) / dt
+        s0, d0 = (float(c[0]) for c in path.to_frenet(x[k, [0, 3]][None]))
+        th, kap = path.heading_at(s0), path.curvature_at(s0)
+        tan, nor = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
+        vel, acc = x[k, [1, 4]], x[k, [2, 5]]
+        v0 = float(vel @ tan / max(1.0 - kap * d0, 0.2))
+        if nominal == "kf":
+            s_nom, d_nom = path.to_frenet(ext[k])
+        else:
+            s_nom = s0 + v0 * t + 0.5 * float(acc @ tan) * t**2
+            d_nom = d0 + float(vel @ nor) * t
+        s_hist = path.to_frenet(hist[k])[0]
         r_sum = float(circle_radius(*a["pred_dims"][w]) + circle_radius(*a["ego_dims"][w]))
-        plan = a["ego_xy"][w, H:] if ego_xy is None else ego_xy[k]
-        p = PlanProblem(path.xy, path.s, path.heading, float(s_hist[-1]), float(v0), float(d_hist[-1]),
-                        float(a0), np.asarray(plan, dtype=np.float64), r_sum, dt)
+        plan = np.asarray(a["ego_xy"][w, H : H + F] if ego_xy is None else ego_xy[k], dtype=np.float64)
+        p = PlanProblem(path.xy, path.s, path.heading, s0, d0, v0, np.asarray(s_nom, dtype=np.float64),
+                        np.asarray(d_nom, dtype=np.float64), _desired_speed(v_des, s_hist, v0, dt), plan, r_sum, dt,
+                        pred_offsets=a["pred_dims"][w, 0] / 3.0 * OFFSETS,
+                        ego_circles=ego_circles(plan, a["ego_xy"][w, H - 1], a["ego_psi"][w, H - 1], a["ego_dims"][w, 0]))
         probs.append(p)
-        demos.append(controls_from_states(p.s0, p.v0, p.d0, sd[H:, 0], sd[H:, 1], dt))
-    return probs, np.array(demos).reshape(len(idx), F, 2)
+        if a["pred_xy"].shape[1] >= H + F:
+            fs, fd = path.to_frenet(a["pred_xy"][w, H : H + F])
+            demos[k] = controls_from_states(p, fs, fd)
+    return probs, demos

@@ -1,33 +1,63 @@
-"""IRL features of the pred's future and the cost C = θᵀ Σ_t φ (paper Sec. III-C).
+"""The rational driver's planning problem, its linear rollout and the named cost features.
 
-The pred's controls are ``u = (a_t, w_t)`` for t = 1..F: longitudinal acceleration along its
-reference path and lateral velocity. A semi-implicit Euler rollout turns them into speed,
-arc length and lateral offset, so a recorded future is reproduced exactly by its controls
-(:func:`controls_from_states`). Features per step:
+The pred's controls are *deviations* from a nominal trajectory, ``u = (δa_t, δw_t)`` for
+t = 1..F: the longitudinal acceleration along its reference path and the lateral speed, each
+minus what the nominal does. The nominal is the driver keeping its state: the constant-
+acceleration Kalman filter the CVAE's prior uses (:mod:`particlepred.kinematics`), expressed
+in the path frame (:mod:`particlepred.planning.demos` builds it). The rollout is linear,
 
-- ``interaction``: exp(-gap / 1 m), gap the distance between the two vehicles' centres minus
-  the sum of their footprint radii (three-circle radius): near 1 when they touch, ~0 apart;
-- ``speed_gap``: (v - v_limit)^2, the limit estimated from the training data;
-- ``acceleration``: a^2;
-- ``lateral``: d^2, the deviation from the target lane (the route's reference path);
-- ``jerk``: (a_t - a_{t-1})^2 (a_0 from the history): human drivers change acceleration
-  smoothly. Measured on the validation recordings: without it the held-out Laplace
-  log-likelihood drops from -17.39 to -19.51 per demonstration, and the MPC optimum's mean
-  |Δa| per step rises from 0.12 to 0.16 m/s² (its 1 s error from 0.70 to 0.75 m).
+    s = s_nom + dt² · T u_a,    d = d_nom + dt · L u_w,
 
-Each feature is divided by its mean over the training demonstrations (``scales``), so θ = 1 is
-a neutral hand-set reference. Everything is torch, so gradients and Hessians with respect to
-the controls come from autograd.
+with L the lower-triangular ones matrix and T_tj = t − j + 1 for j <= t (semi-implicit Euler),
+so a recorded future is reproduced exactly by its controls (:func:`controls_from_states`) and a
+Gaussian over u is a Gaussian over (s, d).
+
+Features per step (the registry :data:`REGISTRY`; C = Σ_k θ_k / scale_k Σ_t φ_k,t):
+
+- ``interaction``: Σ_{i,j} exp(−gap_ij / 1 m) over the 3 × 3 circle pairs of the two
+  vehicles' three-circle footprints (gap_ij the distance of two circle centres minus the two
+  radii): a smooth soft-min of the footprint gap, near 1 when they touch, ~0 apart. (The
+  distance of the vehicles' centres would call two cars bumper to bumper 2 m apart.) The one
+  non-quadratic features; its value and its derivatives come from one numba kernel
+  (:mod:`particlepred.planning._kernels`).
+- ``collision``: Σ_{i,j} b(gap_ij)², b the penetration depth smoothed over 5 cm. The recorded
+  futures never overlap (closest gap 0.28 m), so its weight cannot be learned from them: it
+  is a constraint written as a penalty, set by hand (:data:`particlepred.planning.fit.COLLISION_WEIGHT`)
+  and held out of the fit. Without it the fitted interaction (about 2.6 nats per step at
+  contact) lets the optimum drive into a parked car rather than brake.
+- ``speed_gap``: (v_t − v_des)², v_des the driver's own desired speed from its history.
+- ``accel_change``: δa_t², the acceleration's departure from the nominal (acceleration
+  persistence; a² would pull every driver's current acceleration to 0 at once).
+- ``jerk``: (δa_t − δa_{t−1})², δa_0 = 0: deviations build up smoothly.
+- ``snap``: (δa_t − 2δa_{t−1} + δa_{t−2})², zero before t = 1: a deviation that has started
+  goes on (the KF's acceleration is uncertain, and its error persists).
+- ``lateral_rate_change``: δw_t², the lateral speed's departure from the nominal (offset
+  persistence: drivers keep their lateral drift instead of snapping to the path).
+- ``lateral_accel``, ``lateral_jerk``: the first and second differences of δw, the lateral
+  counterparts of ``jerk`` and ``snap``.
+- ``lateral``: d_t², the pull toward the route's reference path.
+
+The max-ent model with these features is a structured Gaussian over the deviations (exactly,
+when the interaction is negligible): the fit chooses how each kind of deviation is allowed to
+grow with the horizon. On the validation recordings, 1 s: the held-out log-likelihood of the
+future positions per demonstration is 26.7 without ``snap``, ``lateral_accel`` and
+``lateral_jerk``, 31.1 with ``lateral_accel``, 36.3 adding ``lateral_jerk`` and 38.1 adding
+``snap``; without ``lateral_rate_change`` (the old model's only lateral term was d²) it falls
+from 26.7 to 13.3 and the optimum's 1 s error rises from 0.24 to 0.60 m.
+
+Every quadratic feature is the square of an affine function of the controls, r = M x + c with
+x = (δa_1..F, δw_1..F): M depends on the horizon only, c on the problem. That one definition
+serves every backend: the cost, its gradient and exact Hessian (the IRL fit), the OSQP and
+cvxpy MPC and the weighting of N particles all read M and c from here, by feature name.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
-import torch
 
-FEATURES = ("interaction", "speed_gap", "acceleration", "lateral", "jerk")
 GAP_SCALE_M = 1.0
 
 
@@ -38,83 +68,197 @@ class PlanProblem:
     Attributes
     ----------
     path_xy, path_s, path_heading : ndarray
-        The pred's reference path (vertices, arc length, heading).
-    s0, v0, d0, a0 : float
-        Current arc length, speed along the path, lateral offset, last acceleration.
+        The pred's reference path (vertices (M, 2), arc length (M,), heading (M,)).
+    s0, d0, v0 : float
+        Current arc length, lateral offset and speed along the path (from the KF).
+    s_nom, d_nom : ndarray, shape (F,)
+        The nominal (state-keeping) future, absolute arc length and offset.
+    v_des : float
+        The driver's desired speed, m/s.
     ego_xy : ndarray, shape (F, 2)
         The ego's planned (or recorded) future positions.
     r_sum : float
         Sum of the two footprint radii, m.
     dt : float
+    pred_offsets : ndarray (I,)
+        The pred's circle centres along its heading, m (default: its centre only).
+    ego_circles : ndarray (F, J, 2), optional
+        The ego's circle centres per step (default: ``ego_xy``, one circle).
     """
 
     path_xy: np.ndarray
     path_s: np.ndarray
     path_heading: np.ndarray
     s0: float
-    v0: float
     d0: float
-    a0: float
+    v0: float
+    s_nom: np.ndarray
+    d_nom: np.ndarray
+    v_des: float
     ego_xy: np.ndarray
     r_sum: float
     dt: float = 0.2
+    pred_offsets: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    ego_circles: np.ndarray | None = None
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.ego_circles is None:
+            self.ego_circles = np.asarray(self.ego_xy, dtype=np.float64)[:, None, :]
 
     @property
     def n(self):
-        return len(self.ego_xy)
+        return len(self.s_nom)
+
+    @property
+    def v_nom(self):
+        """Nominal speed along the path (F,)."""
+        return np.diff(self.s_nom, prepend=self.s0) / self.dt
+
+    @property
+    def w_nom(self):
+        """Nominal lateral speed (F,)."""
+        return np.diff(self.d_nom, prepend=self.d0) / self.dt
+
+    @property
+    def a_nom(self):
+        """Nominal acceleration along the path (F,)."""
+        return np.diff(self.v_nom, prepend=self.v0) / self.dt
+
+
+@lru_cache(maxsize=64)
+def rollout_matrices(F, dt):
+    """(Bs (F, F), Bd (F, F)): s − s_nom = Bs u_a, d − d_nom = Bd u_w (read-only)."""
+    j = np.arange(F)
+    T = np.where(j[:, None] >= j[None, :], j[:, None] - j[None, :] + 1, 0).astype(np.float64)
+    Bs, Bd = dt * dt * T, dt * np.tril(np.ones((F, F)))
+    Bs.flags.writeable = Bd.flags.writeable = False
+    return Bs, Bd
 
 
 def rollout(u, p):
-    """Controls (..., F, 2) -> speed, arc length and lateral offset, each (..., F)."""
-    a, w = u[..., 0], u[..., 1]
-    v = p.v0 + p.dt * torch.cumsum(a, -1)
-    s = p.s0 + p.dt * torch.cumsum(v, -1)
-    d = p.d0 + p.dt * torch.cumsum(w, -1)
+    """Controls (..., F, 2) -> speed, arc length and lateral offset along ``p``'s path, each (..., F)."""
+    u = np.asarray(u, dtype=np.float64)
+    Bs, Bd = rollout_matrices(p.n, p.dt)
+    s = p.s_nom + u[..., 0] @ Bs.T
+    d = p.d_nom + u[..., 1] @ Bd.T
+    v = p.v_nom + p.dt * np.cumsum(u[..., 0], -1)
     return v, s, d
 
 
-def _path_point(p, s, d):
-    # the path arrays are read-only views; torch wants its own (writable) copies
-    S = torch.tensor(np.array(p.path_s), dtype=s.dtype)
-    P = torch.tensor(np.array(p.path_xy), dtype=s.dtype)
-    TH = torch.tensor(np.array(p.path_heading), dtype=s.dtype)
-    i = torch.clamp(torch.searchsorted(S, s.detach().contiguous()) - 1, 0, len(S) - 2)
-    h = S[i + 1] - S[i]
-    t = (s - S[i]) / h  # beyond the ends this extrapolates the end segments linearly
-    xy = P[i] + t[..., None] * (P[i + 1] - P[i])
-    ang = TH[i] + t * (TH[i + 1] - TH[i])
-    n = torch.stack([-torch.sin(ang), torch.cos(ang)], -1)
-    return xy + d[..., None] * n
+def controls_from_states(p, s, d):
+    """Controls (..., F, 2) that reproduce absolute arc lengths and offsets (..., F) under :func:`rollout`."""
+    ds = (np.asarray(s, dtype=np.float64) - p.s_nom) / p.dt
+    dv = np.diff(ds, axis=-1, prepend=0.0)
+    ua = np.diff(dv, axis=-1, prepend=0.0) / p.dt
+    uw = np.diff((np.asarray(d, dtype=np.float64) - p.d_nom) / p.dt, axis=-1, prepend=0.0)
+    return np.stack([ua, uw], -1)
 
 
-def features(u, p, v_limit):
-    """Per-step features (..., F, K), in the order of :data:`FEATURES` (unscaled)."""
-    v, s, d = rollout(u, p)
-    xy = _path_point(p, s, d)
-    ego = torch.as_tensor(p.ego_xy, dtype=u.dtype)
-    dist = torch.sqrt(((xy - ego) ** 2).sum(-1) + 1e-9)
-    a = u[..., 0]
-    a_prev = torch.cat([torch.full_like(a[..., :1], p.a0), a[..., :-1]], -1)
-    return torch.stack(
-        [torch.exp(-(dist - p.r_sum) / GAP_SCALE_M), (v - v_limit) ** 2, a**2, d**2, (a - a_prev) ** 2], -1
-    )
+# -- the registry of quadratic features: r_t = (M x + c)_t, x = (u_a, u_w) -----------------------
+
+def _zeros(F):
+    return np.zeros((F, 2 * F))
 
 
-def cost(u, p, theta, scales, v_limit):
-    """C(u) = Σ_t Σ_k θ_k φ_tk / scale_k; u (..., F, 2) -> (...)."""
-    th = torch.as_tensor(np.asarray(theta) / np.asarray(scales), dtype=u.dtype)
-    return (features(u, p, v_limit) * th).sum((-1, -2))
+def _speed_gap_M(F, dt):
+    M = _zeros(F)
+    M[:, :F] = dt * np.tril(np.ones((F, F)))
+    return M
 
 
-def feature_sums(u, p, v_limit):
-    """Σ_t φ (..., K): C is linear in these."""
-    return features(u, p, v_limit).sum(-2)
+def _accel_M(F, dt):
+    M = _zeros(F)
+    M[:, :F] = np.eye(F)
+    return M
 
 
-def controls_from_states(s0, v0, d0, s, d, dt=0.2):
-    """Controls (..., F, 2) that reproduce arc lengths and offsets (..., F) under :func:`rollout`."""
-    s, d = np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64)
-    v = np.diff(s, axis=-1, prepend=np.full(s.shape[:-1] + (1,), s0)) / dt
-    a = np.diff(v, axis=-1, prepend=np.full(v.shape[:-1] + (1,), v0)) / dt
-    w = np.diff(d, axis=-1, prepend=np.full(d.shape[:-1] + (1,), d0)) / dt
-    return np.stack([a, w], -1)
+def _jerk_M(F, dt):
+    M = _zeros(F)
+    M[:, :F] = np.eye(F) - np.eye(F, k=-1)
+    return M
+
+
+def _lat_rate_M(F, dt):
+    M = _zeros(F)
+    M[:, F:] = np.eye(F)
+    return M
+
+
+def _lat_accel_M(F, dt):
+    M = _zeros(F)
+    M[:, F:] = np.eye(F) - np.eye(F, k=-1)
+    return M
+
+
+def _second_difference(F):
+    # (x_t - 2 x_{t-1} + x_{t-2}) with x_0 = x_{-1} = 0: a change of the deviation's rate
+    return np.eye(F) - 2 * np.eye(F, k=-1) + np.eye(F, k=-2)
+
+
+def _lat_jerk_M(F, dt):
+    M = _zeros(F)
+    M[:, F:] = _second_difference(F)
+    return M
+
+
+def _snap_M(F, dt):
+    M = _zeros(F)
+    M[:, :F] = _second_difference(F)
+    return M
+
+
+def _lateral_M(F, dt):
+    M = _zeros(F)
+    M[:, F:] = rollout_matrices(F, dt)[1]
+    return M
+
+
+@dataclass(frozen=True)
+class QuadraticFeature:
+    """φ_t = r_t², r = M(F, dt) x + c(problem)."""
+
+    name: str
+    matrix: object  # (F, dt) -> (F, 2F)
+    offset: object  # PlanProblem -> (F,)
+    doc: str
+
+
+QUADRATIC = (
+    QuadraticFeature("speed_gap", _speed_gap_M, lambda p: p.v_nom - p.v_des, "(v_t - v_des)^2"),
+    QuadraticFeature("accel_change", _accel_M, lambda p: np.zeros(p.n), "δa_t^2"),
+    QuadraticFeature("jerk", _jerk_M, lambda p: np.zeros(p.n), "(δa_t - δa_{t-1})^2"),
+    QuadraticFeature("snap", _snap_M, lambda p: np.zeros(p.n), "(δa_t - 2 δa_{t-1} + δa_{t-2})^2"),
+    QuadraticFeature("lateral_rate_change", _lat_rate_M, lambda p: np.zeros(p.n), "δw_t^2"),
+    QuadraticFeature("lateral_accel", _lat_accel_M, lambda p: np.zeros(p.n), "(δw_t - δw_{t-1})^2"),
+    QuadraticFeature("lateral_jerk", _lat_jerk_M, lambda p: np.zeros(p.n), "(δw_t - 2 δw_{t-1} + δw_{t-2})^2"),
+    QuadraticFeature("lateral", _lateral_M, lambda p: p.d_nom, "d_t^2"),
+)
+NONLINEAR = ("interaction", "collision")  # from the numba kernel, in this order
+REGISTRY = {**{k: None for k in NONLINEAR}, **{f.name: f for f in QUADRATIC}}
+ALL_FEATURES = tuple(REGISTRY)
+
+
+@lru_cache(maxsize=256)
+def stacked_matrices(names, F, dt):
+    """The quadratic features among ``names``, their M stacked: (K_q, F, 2F), read-only."""
+    quad = [REGISTRY[k].matrix(F, dt) for k in names if k not in NONLINEAR]
+    M = np.stack(quad) if quad else np.zeros((0, F, 2 * F))
+    M.flags.writeable = False
+    return M
+
+
+def offsets(names, p):
+    """c of the quadratic features among ``names`` for problem ``p``: (K_q, F)."""
+    key = ("offsets", names)
+    if key not in p.cache:
+        p.cache[key] = np.array([REGISTRY[k].offset(p) for k in names if k not in NONLINEAR]).reshape(-1, p.n)
+    return p.cache[key]
+
+
+def check_names(names):
+    """Refuse unknown or repeated feature names (a cost file naming a feature this version lacks)."""
+    bad = [k for k in names if k not in REGISTRY]
+    if bad or len(set(names)) != len(names) or not names:
+        raise ValueError(f"features must be distinct names from {ALL_FEATURES}, got {list(names)}")
+    return tuple(names)

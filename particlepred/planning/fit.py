@@ -3,45 +3,89 @@
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from particlepred.planning.demos import problems, speed_limit
-from particlepred.planning.features import FEATURES, feature_sums
-from particlepred.planning.irl import CostModel, derivatives, fit_theta, laplace_loglik
+from particlepred.kinematics import KFConfig
+from particlepred.planning.costmodel import CostModel
+from particlepred.planning.features import ALL_FEATURES
+from particlepred.planning.cost import to_block
+from particlepred.planning.irl import derivatives, fit_theta, laplace_loglik, position_loglik
 
-
-def _derivs(scenes, routeset, v_limit, stride, ego_xy=None, windows=None):
-    idx = np.arange(0, scenes.n_windows, stride) if windows is None else windows
-    P, U = problems(scenes, routeset, ego_xy=ego_xy, windows=idx)
-    return P, U, derivatives(P, U, v_limit)
+DEFAULT_FEATURES = ALL_FEATURES
+COLLISION_WEIGHT = 1000.0  # nats per m² of (smoothed) penetration: 10 cm in one circle pair costs 10
 
 
-def fit_irl(train, heldout, routeset, stride=3, seed=0):
+def _demos(model, scenes, routeset, stride, ego_xy=None, windows=None):
+    idx = np.arange(0, scenes.n_windows, stride) if windows is None else np.asarray(windows)
+    P, U = model.problems(scenes, routeset, ego_xy=ego_xy, windows=idx)
+    return P, U, derivatives(P, U, model.names)
+
+
+def score(model, scenes, routeset, stride=1, derivs=None):
+    """Mean held-out log-likelihood per demonstration of the future positions (s, d) on the
+    driven route, and of the controls, under ``model`` (see :func:`~particlepred.planning.irl.position_loglik`)."""
+    g, hq, hi = derivs if derivs is not None else _demos(model, scenes, routeset, stride)[2]
+    ll = float(laplace_loglik(model.theta, g, hq, hi, model.scales, model.names))
+    return {"positions": position_loglik(ll, model.n_steps, model.dt), "controls": ll, "n": int(g.shape[0])}
+
+
+def references(model, scenes, routeset):
+    """Mean log-likelihood per demonstration of the future positions of every window of
+    ``scenes`` under ``model``, θ = 1 (hand-set) and the shuffled-ego fit's θ (from its meta)."""
+    d = _demos(model, scenes, routeset, 1)[2]
+    out = {"fitted": score(model, scenes, routeset, derivs=d)["positions"],
+           "handset": score(model.with_theta(np.ones(len(model.names))), scenes, routeset, derivs=d)["positions"]}
+    shuf = model.meta.get("theta_shuffled")
+    if isinstance(shuf, dict) and set(shuf) == set(model.names):
+        out["shuffled"] = score(model.with_theta([shuf[k] for k in model.names]), scenes, routeset, derivs=d)["positions"]
+    out["n_demos"] = int(d[0].shape[0])
+    return out
+
+
+def fit_irl(train, heldout, routeset, names=DEFAULT_FEATURES, n_steps=5, nominal="kf", kf=KFConfig(q=30.0, r=0.005),
+            v_des="hist_max", stride=3, seed=0, interaction_weight=None):
     """Fit θ on ``train`` windows (every ``stride``-th), score it on ``heldout`` (other recordings).
+
+    ``interaction_weight``, if given, fixes the interaction's per-step weight w = θ / scale (the
+    cost of one step at contact, in nats) instead of fitting it: at 1 s no recorded pair comes
+    close enough for the data to identify it (the free fit drives it to 0), so the 1 s cost
+    takes it from the 3 s fit, where they do.
 
     References: θ set by hand (all ones after scaling) and θ fitted on the same training pairs
     with each ego swapped for the ego of another, random window (the interaction then carries
     no signal). Returns the :class:`CostModel` with all three held-out log-likelihoods in meta.
     """
-    v_limit = speed_limit(train)
-    P, U, (g, h) = _derivs(train, routeset, v_limit, stride)
-    sums = np.array([feature_sums(torch.as_tensor(u), p, v_limit).numpy() for p, u in zip(P, U)])
-    scales = np.maximum(sums.mean(0), 1e-6)
-    theta, ll_train = fit_theta(g, h, scales)
-    _, _, (gv, hv) = _derivs(heldout, routeset, v_limit, stride)
+    model = CostModel(names, np.ones(len(names)), np.ones(len(names)), n_steps, nominal, kf, v_des)
+    P, U, (g, hq, hi) = _demos(model, train, routeset, stride)
+    unit = model.cost
+    sums = np.array([unit.feature_sums(to_block(u), p) for p, u in zip(P, U)])
+    model.scales = np.maximum(sums.mean(0), 1e-6)
+    if "collision" in names:  # never seen in demonstrations: unit scale, weight fixed below
+        model.scales[names.index("collision")] = 1.0
+    fixed = {"collision": COLLISION_WEIGHT} if "collision" in names else {}
+    if interaction_weight is not None and "interaction" in names:
+        fixed["interaction"] = float(interaction_weight) * model.scales[names.index("interaction")]
+    theta, ll_train = fit_theta(g, hq, hi, model.scales, model.names, fixed=fixed)
+    model.theta = theta
+    dh = _demos(model, heldout, routeset, stride)[2]
     rng = np.random.default_rng(seed)
     idx = np.arange(0, train.n_windows, stride)
     H = train.n_hist
-    swapped = train.arrays["ego_xy"][rng.permutation(idx), H:]
-    _, _, (gs, hs) = _derivs(train, routeset, v_limit, stride, ego_xy=swapped, windows=idx)
-    theta_shuf, _ = fit_theta(gs, hs, scales)
-    meta = {
-        "train_loglik": ll_train,
-        "heldout_loglik": float(laplace_loglik(theta, gv, hv, scales)),
-        "heldout_loglik_handset": float(laplace_loglik(np.ones(len(FEATURES)), gv, hv, scales)),
-        "heldout_loglik_shuffled": float(laplace_loglik(theta_shuf, gv, hv, scales)),
-        "theta_shuffled": {k: float(v) for k, v in zip(FEATURES, theta_shuf)},
+    swapped = train.arrays["ego_xy"][rng.permutation(idx), H : H + n_steps]
+    gs, hqs, his = _demos(model, train, routeset, stride, ego_xy=swapped, windows=idx)[2]
+    # swapped egos overlap the preds by construction: the collision constraint is left out there
+    theta_shuf, _ = fit_theta(gs, hqs, his, model.scales, model.names,
+                              fixed={"collision": 0.0} if "collision" in names else None)
+    held = score(model, heldout, routeset, derivs=dh)
+    model.meta = {
+        "train_loglik_controls": ll_train,
+        "heldout_loglik": held["positions"],
+        "heldout_loglik_handset": score(model.with_theta(np.ones(len(names))), heldout, routeset, derivs=dh)["positions"],
+        "heldout_loglik_shuffled": score(model.with_theta(theta_shuf), heldout, routeset, derivs=dh)["positions"],
+        "loglik_of": "future positions (s, d) on the driven route, per demonstration",
+        "theta_shuffled": {k: float(v) for k, v in zip(names, theta_shuf)},
+        "interaction_fixed_from": None if interaction_weight is None else f"w = {float(interaction_weight):.6g} per step",
+        "collision_weight_fixed": COLLISION_WEIGHT if "collision" in names else None,
         "n_train_demos": len(P),
-        "n_heldout_demos": int(gv.shape[0]),
+        "n_heldout_demos": held["n"],
     }
-    return CostModel(theta, scales, v_limit, meta)
+    return model

@@ -1,17 +1,21 @@
 """The rational optimum: ξ_opt = argmin C over the pred's controls, given the ego's plan.
 
-The convex part of C (acceleration, jerk, speed gap, lateral deviation: sums of squares of
-affine functions of the controls) and the bounds (braking up to 4 m/s², an acceleration
-limit, |lateral speed| <= 1 m/s, v >= 0) form a QP whose matrices are fixed per cost: by
-default it is set up once on OSQP's own API and each solve only updates the linear term and
-the bounds; the same QP is also kept as a cvxpy problem in DPP form (square-rooted weights and
-state-dependent offsets as Parameters), the readable reference. The non-convex interaction term is handled
-by sequential convex programming: linearise it at the current iterate, add a proximal term and
-a trust region, solve, keep the step if the true cost fell, otherwise shrink the region.
+The quadratic part of C (every feature but the interaction: sums of squares of affine
+functions of the controls, :data:`~particlepred.planning.features.REGISTRY`) and the bounds form
+a QP whose matrix is fixed per cost: by default it is set up once on OSQP's own API and each
+solve only updates the linear term and the bounds; the same QP is also kept as a cvxpy problem
+in DPP form (square-rooted weights as constants, the problem's offsets as Parameters), the
+readable reference. The non-convex interaction term is handled by sequential convex
+programming: linearise it at the current iterate, add a proximal term and a trust region,
+solve, keep the step if the true cost fell, otherwise shrink the region.
+
+Bounds, on the absolute controls: braking up to 4 m/s² (the paper's), accelerating up to
+2.5 m/s², |lateral speed| <= 1 m/s, v >= 0. Each box bound is widened to include the nominal's
+own value where the nominal exceeds it (the KF's extrapolation of a real driver is feasible by
+definition); v >= 0 is kept as it is, so a braking nominal that would reverse stops instead.
 
 If the problem cannot be solved (infeasible, solver error), :meth:`MPC.optimum` returns the
-fallback trajectory, flagged: constant speed max(v0, 0) along the path with the lateral offset
-held. It never raises mid-stream.
+nominal, flagged. It never raises mid-stream.
 """
 
 from __future__ import annotations
@@ -19,13 +23,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import cvxpy as cp
 import numpy as np
-import torch
 
-from particlepred.planning.fastcost import control_cost, path_point
-from particlepred.planning.fastcost import rollout as fast_rollout
-from particlepred.planning.features import FEATURES, GAP_SCALE_M, cost
+from particlepred.planning.cost import from_block, to_block
+from particlepred.planning.features import offsets, rollout, stacked_matrices
 
 A_MIN, A_MAX, W_MAX = -4.0, 2.5, 1.0
 
@@ -34,7 +35,7 @@ A_MIN, A_MAX, W_MAX = -4.0, 2.5, 1.0
 class MPCResult:
     """The optimum (or the fallback) of one problem."""
 
-    u: np.ndarray  # (F, 2) acceleration, lateral speed
+    u: np.ndarray  # (F, 2) deviation controls (acceleration, lateral speed)
     s: np.ndarray
     d: np.ndarray
     v: np.ndarray
@@ -46,233 +47,209 @@ class MPCResult:
     seconds: float
 
 
+def bounds(p):
+    """(lo, hi) on x = (u_a, u_w) (2F,), and the lower bound of dt·cumsum(u_a) (F,) that keeps v >= 0."""
+    a, w = p.a_nom, p.w_nom
+    lo = np.concatenate([np.minimum(A_MIN - a, 0.0), np.minimum(-W_MAX - w, 0.0)])
+    hi = np.concatenate([np.maximum(A_MAX - a, 0.0), np.maximum(W_MAX - w, 0.0)])
+    return lo, hi, -p.v_nom
+
+
 class _OSQPSubproblem:
     """The SCP subproblem on OSQP's own API: P and A are fixed per MPC object, only q and the
-    bounds change, so each solve is an in-place update (tens of µs, against ~1.5 ms for the
-    same problem through cvxpy)."""
+    bounds change, so each solve is an in-place update."""
 
-    def __init__(self, F, dt, w, rho):
-        import osqp
+    def __init__(self, Hq, F, dt, rho):
         from scipy import sparse
 
+        self.F, self.dt, self.rho = F, dt, rho
+        self.P = sparse.triu(sparse.csc_matrix(Hq + 2 * rho * np.eye(2 * F)), format="csc")
         L = np.tril(np.ones((F, F)))
-        D = np.eye(F) - np.eye(F, k=-1)
-        I = np.eye(F)
-        self.F, self.dt, self.rho, self.L, self.D = F, dt, rho, L, D
-        self.sv, self.sa, self.sd, self.sj = (np.sqrt(w[k]) for k in ("speed_gap", "acceleration", "lateral", "jerk"))
-        Pa = 2 * (self.sa**2 * I + self.sj**2 * D.T @ D + self.sv**2 * dt**2 * L.T @ L + rho * I)
-        Pw = 2 * (self.sd**2 * dt**2 * L.T @ L + rho * I)
-        P = sparse.block_diag([Pa, Pw], format="csc")
-        A = sparse.vstack([sparse.eye(2 * F), sparse.csc_matrix(np.hstack([dt * L, np.zeros((F, F))]))], format="csc")
-        # q is affine in (a0, v0 - v_limit, d0) and the iterate: precompute its fixed parts
-        e0 = np.zeros(F)
-        e0[0] = 1.0
-        self.qa_a0 = -2 * self.sj**2 * D.T @ e0
-        self.qa_v = 2 * self.sv**2 * dt * L.T @ np.ones(F)
-        self.qw_d = 2 * self.sd**2 * dt * L.T @ np.ones(F)
-        self.solver = osqp.OSQP()
-        self.solver.setup(sparse.triu(P, format="csc"), np.zeros(2 * F), A, -np.ones(3 * F), np.ones(3 * F),
-                          verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=False, warm_starting=True,
-                          max_iter=20000)
+        self.A = sparse.vstack([sparse.eye(2 * F), sparse.csc_matrix(np.hstack([dt * L, np.zeros((F, F))]))],
+                               format="csc")
+        self._setup()
 
-    def solve(self, p, v_limit, g, u_k, delta):
-        F, rho = self.F, self.rho
-        qa = p.a0 * self.qa_a0 + (p.v0 - v_limit) * self.qa_v - 2 * rho * u_k[:, 0] + g[:, 0]
-        qw = p.d0 * self.qw_d - 2 * rho * u_k[:, 1] + g[:, 1]
-        box = np.array([[A_MIN, A_MAX], [-W_MAX, W_MAX]])
-        lo = np.empty(3 * F)
-        hi = np.empty(3 * F)
-        lo[: 2 * F] = np.maximum(box[:, 0], u_k - delta).T.ravel()
-        hi[: 2 * F] = np.minimum(box[:, 1], u_k + delta).T.ravel()
-        lo[2 * F:], hi[2 * F:] = -p.v0, np.inf
-        if (lo > hi).any():
-            return None, "infeasible trust region"
-        self.solver.update(q=np.concatenate([qa, qw]), l=lo, u=hi)
+    def _setup(self):
+        import osqp
+
+        n = 2 * self.F
+        self.solver = osqp.OSQP()
+        self.solver.setup(self.P, np.zeros(n), self.A, -np.ones(n + self.F), np.ones(n + self.F), verbose=False,
+                          eps_abs=1e-7, eps_rel=1e-7, polishing=False, warm_starting=True, max_iter=20000)
+
+    def __getstate__(self):  # an OSQP solver object cannot be pickled: rebuild it on unpickle
+        return {k: v for k, v in self.__dict__.items() if k != "solver"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._setup()
+
+    def solve(self, q_lin, lo, hi, vlo):
+        n = 2 * self.F
+        self.solver.update(q=q_lin, l=np.concatenate([lo, vlo]), u=np.concatenate([hi, np.full(self.F, np.inf)]))
         res = self.solver.solve(raise_error=False)
         status = res.info.status
         if res.x is None or not status.startswith("solved") or not np.isfinite(res.x).all():
             return None, status
-        return np.stack([res.x[:F], res.x[F:]], -1), "optimal"
+        return np.asarray(res.x[:n], dtype=np.float64), "optimal"
 
 
 class _CvxpySubproblem:
     """The same subproblem as a cvxpy problem in DPP form (the readable reference)."""
 
-    def __init__(self, F, dt, w, rho, solver):
-        L = np.tril(np.ones((F, F)))
-        D = np.eye(F) - np.eye(F, k=-1)
-        self.F, self.solver_name = F, solver
-        self.a, self.lat = cp.Variable(F), cp.Variable(F)
-        P = {k: cp.Parameter(F) for k in ("v_off", "d_off", "j_off", "g_a", "g_w", "a_k", "w_k")}
-        P["v0"] = cp.Parameter()
-        P["delta"] = cp.Parameter(nonneg=True)
-        self.P = P
-        self.sv, sa, self.sd, self.sj = (np.sqrt(w[k]) for k in ("speed_gap", "acceleration", "lateral", "jerk"))
-        obj = (
-            cp.sum_squares(sa * self.a)
-            + cp.sum_squares(self.sj * (D @ self.a) - P["j_off"])
-            + cp.sum_squares(self.sv * dt * (L @ self.a) + P["v_off"])
-            + cp.sum_squares(self.sd * dt * (L @ self.lat) + P["d_off"])
-            + P["g_a"] @ self.a
-            + P["g_w"] @ self.lat
-            + rho * (cp.sum_squares(self.a - P["a_k"]) + cp.sum_squares(self.lat - P["w_k"]))
-        )
-        cons = [
-            self.a >= A_MIN, self.a <= A_MAX, cp.abs(self.lat) <= W_MAX,
-            dt * (L @ self.a) >= -P["v0"],
-            cp.abs(self.a - P["a_k"]) <= P["delta"], cp.abs(self.lat - P["w_k"]) <= P["delta"],
-        ]
-        self.problem = cp.Problem(cp.Minimize(obj), cons)
+    def __init__(self, names, w_quad, F, dt, rho, solver):
+        import cvxpy as cp
 
-    def solve(self, p, v_limit, g, u_k, delta):
-        P, F = self.P, self.F
-        P["v0"].value = float(p.v0)
-        P["v_off"].value = np.full(F, self.sv * (p.v0 - v_limit))
-        P["d_off"].value = np.full(F, self.sd * p.d0)
-        j = np.zeros(F)
-        j[0] = self.sj * p.a0
-        P["j_off"].value = j
-        P["g_a"].value, P["g_w"].value = g[:, 0], g[:, 1]
-        P["a_k"].value, P["w_k"].value = u_k[:, 0], u_k[:, 1]
-        P["delta"].value = delta
+        M = stacked_matrices(names, F, dt)
+        self.F, self.solver_name, self.cp = F, solver, cp
+        self.x = cp.Variable(2 * F)
+        self.c = [cp.Parameter(F) for _ in range(len(M))]
+        self.q, self.lo, self.hi, self.vlo = (cp.Parameter(2 * F), cp.Parameter(2 * F), cp.Parameter(2 * F),
+                                              cp.Parameter(F))
+        L = np.tril(np.ones((F, F)))
+        obj = sum(cp.sum_squares(np.sqrt(w) * Mk @ self.x + ck) for w, Mk, ck in zip(w_quad, M, self.c))
+        obj = obj + self.q @ self.x + rho * cp.sum_squares(self.x)
+        cons = [self.x >= self.lo, self.x <= self.hi, dt * (L @ self.x[:F]) >= self.vlo]
+        self.problem = cp.Problem(cp.Minimize(obj), cons)
+        self.sqrt_w = np.sqrt(w_quad)
+
+    def solve(self, c, q_extra, lo, hi, vlo):
+        for par, ck, sw in zip(self.c, c, self.sqrt_w):
+            par.value = sw * ck
+        self.q.value, self.lo.value, self.hi.value, self.vlo.value = q_extra, lo, hi, vlo
         self.problem.solve(solver=self.solver_name, warm_start=True)
-        if self.problem.status not in ("optimal", "optimal_inaccurate") or self.a.value is None:
+        if self.problem.status not in ("optimal", "optimal_inaccurate") or self.x.value is None:
             return None, self.problem.status
-        return np.stack([self.a.value, self.lat.value], -1), "optimal"
+        return np.asarray(self.x.value, dtype=np.float64), "optimal"
 
 
 class MPC:
-    """Sequential convex MPC under a fitted :class:`~particlepred.planning.irl.CostModel`.
+    """Sequential convex MPC under a fitted :class:`~particlepred.planning.costmodel.CostModel`.
 
     Parameters
     ----------
     cost_model : CostModel
-    n_steps : int
-        Horizon in 0.2 s steps.
+    n_steps : int, optional
+        Horizon in 0.2 s steps (default: the cost model's).
     max_iter : int
         SCP iterations.
     backend : {"osqp", "cvxpy"}
-        ``"osqp"`` (default) solves the convex subproblems on OSQP's own API with the merit
-        function and linearisation in numpy (:mod:`~particlepred.planning.fastcost`);
-        ``"cvxpy"`` is the same SCP written as a DPP cvxpy problem with the torch cost, kept
-        as the readable reference (``tests/test_planning.py`` checks they agree).
+        ``"osqp"`` (default) solves the convex subproblems on OSQP's own API; ``"cvxpy"`` is the
+        same SCP through a DPP cvxpy problem, kept as the readable reference
+        (``tests/test_planning.py`` checks they agree).
     solver : str
         cvxpy solver for the ``"cvxpy"`` backend.
     tol : float
-        Stop when an accepted step lowers C by less than ``tol`` · max(1, |C|). On the 125
-        problems of ``benchmarks/bench_mpc.py`` 1e-5 ends within 3e-4 of a 40-iteration,
-        1e-10 reference (as 1e-7 does) in 4 iterations instead of 6.
+        Stop when an accepted step lowers C by less than ``tol`` · max(1, |C|).
     """
 
-    def __init__(self, cost_model, n_steps=5, dt=0.2, max_iter=8, backend="osqp", solver="OSQP", tol=1e-5):
+    def __init__(self, cost_model, n_steps=None, max_iter=15, backend="osqp", solver="OSQP", tol=1e-5):
         if backend not in ("osqp", "cvxpy"):
             raise ValueError(f"MPC backend must be 'osqp' or 'cvxpy', got {backend!r}")
-        self.cm, self.F, self.dt, self.max_iter, self.backend = cost_model, n_steps, dt, max_iter, backend
-        self.tol = tol
-        w = dict(zip(FEATURES, cost_model.theta / cost_model.scales))
-        self.w = w
-        self.weights = np.asarray(cost_model.theta / cost_model.scales, dtype=np.float64)
+        self.cm, self.F, self.dt = cost_model, int(n_steps or cost_model.n_steps), cost_model.dt
+        self.max_iter, self.backend, self.tol = max_iter, backend, tol
+        self.cost = cost_model.cost
+        self.Hq = self.cost.quad_hessian(self.F, self.dt)
         # proximal weight: keeps each subproblem strictly convex and the step local
-        rho = 1e-3 + 0.05 * max(w["acceleration"], 1e-3)
-        self.sub = _OSQPSubproblem(n_steps, dt, w, rho) if backend == "osqp" else _CvxpySubproblem(n_steps, dt, w, rho, solver)
+        self.rho = 1e-3 * max(float(np.trace(self.Hq)) / (2 * self.F), 1.0)
+        self.sub = (_OSQPSubproblem(self.Hq, self.F, self.dt, self.rho) if backend == "osqp" else
+                    _CvxpySubproblem(self.cost.names, self.cost.w_quad, self.F, self.dt, self.rho, solver))
 
     def true_cost(self, u, p):
         """C(u) under the fitted cost (the SCP's merit function)."""
-        if self.backend == "osqp":
-            return float(control_cost(np.asarray(u, dtype=np.float64), p, self.weights, self.cm.v_limit))
-        return float(cost(torch.as_tensor(u, dtype=torch.float64), p, self.cm.theta, self.cm.scales, self.cm.v_limit))
+        return self.cost(u, p)
 
-    def _path_args(self, p):
-        """The problem's path and plan as the numba kernels take them."""
-        a = np.ascontiguousarray
-        return (a(p.path_s, dtype=np.float64), a(p.path_xy, dtype=np.float64), a(p.path_heading, dtype=np.float64),
-                a(p.ego_xy, dtype=np.float64), p.r_sum, self.weights, self.cm.v_limit, GAP_SCALE_M)
-
-    def _cost_grad(self, u, p):
-        """(C(u), ∂ interaction / ∂u): one fused numba pass for ``"osqp"``, torch for ``"cvxpy"``."""
-        if self.backend == "osqp":
-            from particlepred.planning import _kernels
-
-            return _kernels.cost_and_grad(np.ascontiguousarray(u, dtype=np.float64), p.s0, p.v0, p.d0, p.a0, p.dt,
-                                          *self._path_args(p))
-        return self.true_cost(u, p), self._interaction_grad(u, p)
-
-    def state_costs(self, s, d, p):
-        """C of K futures given as absolute arc lengths and offsets (K, F) on ``p``'s path -> (K,):
-        :func:`~particlepred.planning.fastcost.state_cost` as one numba loop (numpy spends
-        about 1 ms on temporaries for K = 1000), for weighting particles."""
-        from particlepred.planning import _kernels
-
-        a = np.ascontiguousarray
-        return _kernels.state_costs(a(s, dtype=np.float64), a(d, dtype=np.float64), p.s0, p.v0, p.a0, p.dt,
-                                    *self._path_args(p))
-
-    def _interaction_grad(self, u, p):
-        """∂ interaction / ∂u by torch autograd (the ``"cvxpy"`` reference backend)."""
-        t = torch.as_tensor(u, dtype=torch.float64).clone().requires_grad_(True)
-        th = np.zeros(len(FEATURES))
-        th[0] = self.cm.theta[0]
-        cost(t, p, th, self.cm.scales, self.cm.v_limit).backward()
-        return t.grad.numpy()
+    def state_costs(self, s, d, p, terms="all"):
+        """C of N futures given as absolute arc lengths and offsets (N, F) on ``p``'s path -> (N,)."""
+        return self.cost.state_costs(s, d, p, terms)
 
     def feasible(self, u, p, tol=1e-9):
-        """Whether controls (F, 2) satisfy the bounds and keep v >= 0 from ``p``'s state."""
+        """Whether controls (F, 2) satisfy the bounds from ``p``'s nominal."""
         u = np.asarray(u, dtype=np.float64)
         if u.shape != (self.F, 2) or not np.isfinite(u).all():
             return False
-        v = p.v0 + self.dt * np.cumsum(u[:, 0])
-        return bool((u[:, 0] >= A_MIN - tol).all() and (u[:, 0] <= A_MAX + tol).all()
-                    and (np.abs(u[:, 1]) <= W_MAX + tol).all() and (v >= -tol).all())
+        x = to_block(u)
+        lo, hi, vlo = bounds(p)
+        return bool((x >= lo - tol).all() and (x <= hi + tol).all() and (self.dt * np.cumsum(u[:, 0]) >= vlo - tol).all())
 
-    def fallback(self, p):
-        """Constant speed max(v0, 0) along the path, lateral offset held (bounds not enforced)."""
-        a = np.zeros(self.F)
-        if p.v0 < 0:  # a negative speed estimate is noise: stand still instead
-            a[0] = -p.v0 / self.dt
-        return np.stack([a, np.zeros(self.F)], -1)
+    def _result(self, x, p, fallback, status, it, t0):
+        u = from_block(x)
+        v, s, d = rollout(u, p)
+        xy = _xy(p, s, d)
+        return MPCResult(u, s, d, v, xy, self.cost(u, p), fallback, status, it, time.perf_counter() - t0)
 
-    def _result(self, u, p, fallback, status, it, t0):
-        u = np.asarray(u, dtype=np.float64)
-        v, s, d = fast_rollout(u, p)
-        xy = path_point(p, s, d)[0]
-        return MPCResult(u, s, d, v, xy, self.true_cost(u, p), fallback, status, it, time.perf_counter() - t0)
+    def _subsolve(self, x_k, g_int, p, delta):
+        lo, hi, vlo = bounds(p)
+        lo, hi = np.maximum(lo, x_k - delta), np.minimum(hi, x_k + delta)
+        if (lo > hi).any():
+            return None, "infeasible trust region"
+        lin = g_int - 2 * self.rho * x_k
+        if self.backend == "osqp":
+            M = stacked_matrices(self.cost.names, p.n, p.dt)
+            q = 2 * np.einsum("k,kti,kt->i", self.cost.w_quad, M, offsets(self.cost.names, p)) + lin
+            return self.sub.solve(q, lo, hi, vlo)
+        # cvxpy: rho ||x||^2 - 2 rho x_k.x == rho ||x - x_k||^2 up to a constant
+        return self.sub.solve(offsets(self.cost.names, p), lin, lo, hi, vlo)
 
     def optimum(self, p, u0=None):
-        """Solve one problem; never raises on a bad problem (returns the flagged fallback).
+        """Solve one problem; never raises on a bad problem (returns the flagged nominal).
 
         ``u0`` (F, 2) warm-starts the SCP, e.g. the previous step's optimum shifted by one step.
         """
         t0 = time.perf_counter()
         try:
-            if not (np.isfinite([p.s0, p.v0, p.d0, p.a0]).all() and np.isfinite(p.ego_xy).all()):
-                raise ValueError("non-finite state")
-            if u0 is not None and not self.feasible(u0, p):
-                u0 = None  # an infeasible guess could be returned as "best": start from zero
-            u = np.zeros((self.F, 2)) if u0 is None else np.asarray(u0, dtype=np.float64)
-            best, (best_c, best_g) = u, self._cost_grad(u, p)
-            delta, status, it = 2.0, "optimal", 0
+            if not (np.isfinite([p.s0, p.v0, p.d0, p.v_des]).all() and np.isfinite(p.s_nom).all()
+                    and np.isfinite(p.d_nom).all() and np.isfinite(p.ego_xy).all()):
+                raise ValueError("non-finite state or plan")
+            x = np.zeros(2 * self.F) if u0 is None or not self.feasible(u0, p) else to_block(u0)
+            best = x
+            best_c, best_g = self._cost_grad(best, p)
+            delta, status, it = 10.0, "optimal", 0
             for it in range(1, self.max_iter + 1):
-                cand, st = self.sub.solve(p, self.cm.v_limit, best_g, best, delta)
+                cand, st = self._subsolve(best, best_g, p, delta)
                 if cand is None:
-                    if it == 1 and u0 is None:
+                    if it == 1:
                         raise RuntimeError(f"solver status {st}")
                     status = st
                     break
-                if np.max(np.abs(cand - best)) < 1e-5:
+                if np.max(np.abs(cand - best)) < 1e-6:
                     break  # converged: the subproblem's optimum is the current iterate
                 c, g = self._cost_grad(cand, p)
-                if c < best_c - 1e-9:
+                if c < best_c - 1e-12 or not self.feasible(from_block(best), p):
                     gain = best_c - c
                     best, best_c, best_g = cand, c, g
-                    if gain < self.tol * max(1.0, abs(c)):
+                    if 0 <= gain < self.tol * max(1.0, abs(c)):
                         break
                 else:
                     delta *= 0.5
                     if delta < 1e-4:
                         break
             return self._result(best, p, False, status, it, t0)
-        except Exception as exc:  # solver failure, infeasible start: the documented fallback
-            return self._result(self.fallback(p), p, True, f"fallback: {type(exc).__name__}: {exc}", 0, t0)
+        except Exception as exc:  # solver failure, bad input: the documented fallback
+            return self._result(np.zeros(2 * self.F), p, True, f"fallback: {type(exc).__name__}: {exc}", 0, t0)
+
+    def _cost_grad(self, x, p):
+        """(C(x), ∂ safety terms / ∂x): the quadratic part's gradient is the QP's own."""
+        cq, _ = self.cost.quad_parts(x, p)
+        if not self.cost.w_nl.any():
+            return cq, np.zeros_like(x)
+        ci, gi, _ = self.cost.safety(x, p)
+        return cq + ci, gi
+
+
+def _xy(p, s, d):
+    """Cartesian points of (s, d) (..., F) on ``p``'s path, with the kernels' interpolation."""
+    S, P, TH = p.path_s, p.path_xy, p.path_heading
+    i = np.clip(np.searchsorted(S, s) - 1, 0, len(S) - 2)
+    q = (s - S[i]) / (S[i + 1] - S[i])
+    ang = TH[i] + q * (TH[i + 1] - TH[i])
+    n = np.stack([-np.sin(ang), np.cos(ang)], -1)
+    return P[i] + q[..., None] * (P[i + 1] - P[i]) + d[..., None] * n
+
+
+def path_xy(p, s, d):
+    """Cartesian points (..., 2) of absolute arc lengths and offsets (...) on ``p``'s path."""
+    return _xy(p, np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64))
 
 
 def scipy_optimum(mpc, p, u0=None):
@@ -281,16 +258,14 @@ def scipy_optimum(mpc, p, u0=None):
 
     F, dt = mpc.F, mpc.dt
     L = np.tril(np.ones((F, F)))
+    lo, hi, vlo = bounds(p)
 
     def f(x):
-        t = torch.tensor(x.reshape(F, 2), dtype=torch.float64, requires_grad=True)
-        c = cost(t, p, mpc.cm.theta, mpc.cm.scales, mpc.cm.v_limit)
-        c.backward()
-        return float(c.detach()), t.grad.numpy().ravel()
+        return mpc.cost.value_and_grad(x, p)
 
-    cons = [{"type": "ineq", "fun": lambda x: p.v0 + dt * L @ x.reshape(F, 2)[:, 0],
-             "jac": lambda x: np.kron(dt * L, np.array([[1.0, 0.0]]))}]
-    bounds = [(A_MIN, A_MAX), (-W_MAX, W_MAX)] * F
-    x0 = np.zeros(2 * F) if u0 is None else np.asarray(u0).ravel()
-    res = minimize(f, x0, jac=True, method="SLSQP", bounds=bounds, constraints=cons, options={"maxiter": 200, "ftol": 1e-10})
-    return res.x.reshape(F, 2), float(res.fun)
+    cons = [{"type": "ineq", "fun": lambda x: dt * L @ x[:F] - vlo,
+             "jac": lambda x: np.hstack([dt * L, np.zeros((F, F))])}]
+    x0 = np.zeros(2 * F) if u0 is None else to_block(u0)
+    res = minimize(f, x0, jac=True, method="SLSQP", bounds=list(zip(lo, hi)), constraints=cons,
+                   options={"maxiter": 300, "ftol": 1e-12})
+    return from_block(res.x), float(res.fun)

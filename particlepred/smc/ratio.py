@@ -109,7 +109,16 @@ class FixedRatio:
         rho = r / (1.0 + r)
         self.mean = self.map = rho
 
-    def update(self, l_opt, l_s):
+    log_evidence = float("nan")
+
+    @property
+    def share(self):
+        return self.mean
+
+    def predict(self):
+        """No-op: r is fixed."""
+
+    def update(self, log_l_rational, log_l_learned):
         return False
 
     def credible_interval(self, mass=0.9):

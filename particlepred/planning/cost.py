@@ -1,0 +1,124 @@
+"""The cost C(u) = Σ_k θ_k / scale_k Σ_t φ_k,t of :mod:`~particlepred.planning.features`, its
+gradient and exact Hessian in the controls, and C of N futures given as (s, d).
+
+Quadratic features come from the registry's matrices (C_q = Σ_k w_k ‖M_k x + c_k‖²,
+gradient 2 Σ w_k M_kᵀ(M_k x + c_k), Hessian 2 Σ w_k M_kᵀM_k), the interaction from the numba
+kernel of :mod:`~particlepred.planning._kernels` pushed through the linear rollout. x is the
+controls in block layout (u_a, u_w), (2F,).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from particlepred.planning.features import (GAP_SCALE_M, NONLINEAR, controls_from_states, offsets, rollout,
+                                           rollout_matrices, stacked_matrices)
+
+
+def _path_args(p):
+    a = np.ascontiguousarray
+    return (a(p.path_s, dtype=np.float64), a(p.path_xy, dtype=np.float64), a(p.path_heading, dtype=np.float64),
+            a(p.pred_offsets, dtype=np.float64), a(p.ego_circles, dtype=np.float64), float(p.r_sum), GAP_SCALE_M)
+
+
+def to_block(u):
+    """Controls (F, 2) -> x (2F,) = (u_a, u_w)."""
+    u = np.asarray(u, dtype=np.float64)
+    return np.concatenate([u[:, 0], u[:, 1]])
+
+
+def from_block(x):
+    """x (..., 2F) -> controls (..., F, 2)."""
+    F = x.shape[-1] // 2
+    return np.stack([x[..., :F], x[..., F:]], -1)
+
+
+class Cost:
+    """C for one cost model's feature names and weights w = θ / scales (by name).
+
+    Parameters
+    ----------
+    names : tuple of str
+        Feature names (:data:`~particlepred.planning.features.ALL_FEATURES`).
+    weights : array (K,)
+        θ_k / scale_k in the order of ``names``.
+    """
+
+    def __init__(self, names, weights):
+        self.names = tuple(names)
+        self.weights = np.asarray(weights, dtype=np.float64)
+        self.w_nl = np.array([float(self.weights[self.names.index(k)]) if k in self.names else 0.0 for k in NONLINEAR])
+        self.w_int = float(self.w_nl[0])
+        self.w_quad = np.array([w for k, w in zip(self.names, self.weights) if k not in NONLINEAR])
+
+    def quad_hessian(self, F, dt):
+        """2 Σ w_k M_kᵀ M_k (2F, 2F): the Hessian of the quadratic part, the same for every problem."""
+        M = stacked_matrices(self.names, F, dt)
+        return 2 * np.einsum("k,kti,ktj->ij", self.w_quad, M, M)
+
+    def quad_parts(self, x, p):
+        """(C_q, ∇C_q) at x (2F,)."""
+        M = stacked_matrices(self.names, p.n, p.dt)
+        r = M @ x + offsets(self.names, p)
+        return float(np.dot(self.w_quad, (r**2).sum(-1))), 2 * np.einsum("k,kti,kt->i", self.w_quad, M, r)
+
+    def nonlinear(self, x, p, hessian=False):
+        """Unweighted (Σ_t φ (2,), ∇ (2, 2F), ∇² (2, 2F, 2F) or None) of the interaction and the
+        collision feature at x."""
+        from particlepred.planning import _kernels
+
+        F = p.n
+        _, s, d = rollout(np.stack([x[:F], x[F:]], -1), p)
+        phi, g, h = _kernels.interaction_derivs(s, d, *_path_args(p))
+        Bs, Bd = rollout_matrices(F, p.dt)
+        grad = np.concatenate([g[:, :, 0].T @ Bs, g[:, :, 1].T @ Bd], -1)
+        if not hessian:
+            return phi.sum(0), grad, None
+        B = np.zeros((F, 2, 2 * F))
+        B[:, 0, :F], B[:, 1, F:] = Bs, Bd
+        return phi.sum(0), grad, np.einsum("tai,tmab,tbj->mij", B, h, B)
+
+    def safety(self, x, p, hessian=False):
+        """The weighted interaction and collision terms: (value, ∇ (2F,), ∇² (2F, 2F) or None)."""
+        v, g, h = self.nonlinear(x, p, hessian)
+        return float(self.w_nl @ v), self.w_nl @ g, None if h is None else np.einsum("m,mij->ij", self.w_nl, h)
+
+    def value_and_grad(self, x, p):
+        """(C(x), ∇C(x)) for x (2F,)."""
+        cq, gq = self.quad_parts(x, p)
+        if not self.w_nl.any():
+            return cq, gq
+        ci, gi, _ = self.safety(x, p)
+        return cq + ci, gq + gi
+
+    def __call__(self, u, p):
+        """C of controls (F, 2)."""
+        return self.value_and_grad(to_block(u), p)[0]
+
+    def feature_sums(self, x, p):
+        """Σ_t φ_k (K,) in the order of ``names`` (C is linear in these)."""
+        M = stacked_matrices(self.names, p.n, p.dt)
+        q = iter(((M @ x + offsets(self.names, p)) ** 2).sum(-1))
+        nl = self.nonlinear(x, p)[0]
+        return np.array([nl[NONLINEAR.index(k)] if k in NONLINEAR else next(q) for k in self.names])
+
+    def state_costs(self, s, d, p, terms="all"):
+        """C of N futures given as absolute arc lengths and offsets (N, F) on ``p``'s path -> (N,).
+
+        ``terms``: ``"all"``, ``"safety"`` (the weighted interaction and collision terms) or
+        ``"habit"`` (the quadratic part).
+        """
+        from particlepred.planning import _kernels
+
+        s, d = np.ascontiguousarray(s, dtype=np.float64), np.ascontiguousarray(d, dtype=np.float64)
+        out = np.zeros(len(s))
+        if terms in ("all", "habit") and len(self.w_quad):
+            u = controls_from_states(p, s, d)
+            x = np.concatenate([u[..., 0], u[..., 1]], -1)
+            M = stacked_matrices(self.names, p.n, p.dt)
+            r = np.einsum("kti,ni->nkt", M, x) + offsets(self.names, p)
+            out += (r**2).sum(-1) @ self.w_quad
+        if terms in ("all", "safety") and self.w_nl.any():
+            out += _kernels.interaction_values(s, d, *_path_args(p)) @ self.w_nl
+        return out
+

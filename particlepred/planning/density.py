@@ -1,0 +1,157 @@
+"""The rational driver's predictive distribution: the max-ent model expanded at the optimum.
+
+Under the max-ent IRL model p(u) ∝ exp(−C(u)). Expanded to second order at the MPC optimum u*,
+where the gradient vanishes (up to the bounds), it is the Gaussian
+
+    u ~ N(u*, H⁻¹),   H = H_habit + w_int · P⁺(∇² interaction (u*)),
+
+H_habit the quadratic features' constant Hessian and P⁺ the positive part (negative
+eigenvalues set to 0, as in the fit, :mod:`~particlepred.planning.irl`): where the interaction
+is locally concave it does not widen the distribution, so the variance never exceeds that of
+the habit terms alone. The rollout is linear, so the future (s, d) on the path is Gaussian too,
+N(B u* + nominal, B H⁻¹ Bᵀ).
+
+**Bounds.** Draws are clipped to the MPC's bounds (box bounds on the controls, then v >= 0 by
+holding the vehicle where its speed would turn negative), and :meth:`RationalDensity.sample`
+reports the share of draws that were clipped. The density is the unclipped Gaussian: exact where
+that share is small, which the fitted costs give (``models/irl-ft*/README.md`` quotes it).
+
+**Scoring an observation.** :meth:`RationalDensity.logpdf_xy` scores a Cartesian point at a
+step: it is moved to the path frame, and the density carries the Jacobian of that map,
+|det ∂(s, d)/∂(x, y)| = 1 / |1 − κ d|; a tracker's position covariance Σ is rotated into the
+path frame (J Σ Jᵀ) and added. :class:`RationalMixture` mixes the density over the route
+posterior's candidate paths, so a route error is not charged to the rational hypothesis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import logsumexp
+
+from particlepred.planning.cost import to_block
+from particlepred.planning.features import rollout_matrices
+from particlepred.planning.irl import positive_part
+from particlepred.planning.mpc import bounds, path_xy
+
+
+@dataclass
+class RationalDensity:
+    """N(mean, cov) over one path's future (s_1..F, d_1..F), from one optimum.
+
+    Attributes
+    ----------
+    problem : PlanProblem
+    x_opt : ndarray (2F,)
+        The optimum's controls (u_a, u_w).
+    cov_x : ndarray (2F, 2F)
+        H⁻¹, the controls' covariance.
+    mean_sd : ndarray (F, 2)
+        The optimum's (s, d), absolute arc length.
+    cov_sd : ndarray (F, 2, 2)
+        Each step's (s, d) covariance.
+    """
+
+    problem: object
+    x_opt: np.ndarray
+    cov_x: np.ndarray
+    mean_sd: np.ndarray
+    cov_sd: np.ndarray
+
+    @classmethod
+    def at_optimum(cls, mpc, problem, result):
+        """Build it from an :class:`~particlepred.planning.mpc.MPC` and its result on ``problem``."""
+        x = to_block(result.u)
+        H = mpc.Hq.copy()
+        if mpc.cost.w_nl.any():
+            hn = mpc.cost.nonlinear(x, problem, hessian=True)[2]
+            H += sum(w * positive_part(h) for w, h in zip(mpc.cost.w_nl, hn) if w)
+        cov_x = np.linalg.inv(H)
+        cov_x = 0.5 * (cov_x + cov_x.T)
+        F = problem.n
+        Bs, Bd = rollout_matrices(F, problem.dt)
+        css, cdd = Bs @ cov_x[:F, :F] @ Bs.T, Bd @ cov_x[F:, F:] @ Bd.T
+        csd = Bs @ cov_x[:F, F:] @ Bd.T
+        cov_sd = np.stack([np.stack([np.diag(css), np.diag(csd)], -1), np.stack([np.diag(csd), np.diag(cdd)], -1)], -2)
+        return cls(problem, x, cov_x, np.stack([result.s, result.d], -1), cov_sd)
+
+    def sample(self, n, rng):
+        """n draws: (s, d) (n, F, 2), xy (n, F, 2) and the share of draws the bounds clipped.
+
+        Parameters
+        ----------
+        n : int
+        rng : numpy.random.Generator
+        """
+        p, F = self.problem, self.problem.n
+        L = np.linalg.cholesky(self.cov_x + 1e-12 * np.eye(2 * F))
+        x = self.x_opt + rng.standard_normal((n, 2 * F)) @ L.T
+        lo, hi, _ = bounds(p)
+        xc = np.clip(x, lo, hi)
+        v = p.v_nom + p.dt * np.cumsum(xc[:, :F], -1)
+        clipped = (xc != x).any(-1) | (v < 0).any(-1)
+        vpos = np.maximum(v, 0.0)  # a driver braking to a stop stays there
+        s = p.s0 + p.dt * np.cumsum(vpos, -1)
+        d = p.d_nom + xc[:, F:] @ rollout_matrices(F, p.dt)[1].T
+        return np.stack([s, d], -1), path_xy(p, s, d), float(clipped.mean())
+
+    def _frame(self, t, xy, path):
+        s, d = path.to_frenet(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+        th, kap = path.heading_at(s), path.curvature_at(s)
+        scale = 1.0 - kap * d
+        # J = ∂(s, d)/∂(x, y): rows t / (1 − κd) and n
+        J = np.stack([np.stack([np.cos(th) / scale, np.sin(th) / scale], -1),
+                      np.stack([-np.sin(th), np.cos(th)], -1)], -2)
+        return np.stack([s, d], -1), J, np.abs(1.0 / scale)
+
+    def logpdf_xy(self, t, xy, path, obs_cov=None):
+        """Log density at step ``t`` (0-based) of Cartesian points (K, 2) -> (K,).
+
+        ``path`` is the :class:`~particlepred.geometry.refpath.ReferencePath` of the problem;
+        ``obs_cov`` (2, 2), a tracker's position covariance, is rotated into the path frame and added.
+        """
+        sd, J, detj = self._frame(t, xy, path)
+        S = np.broadcast_to(self.cov_sd[t], (len(sd), 2, 2)).copy()
+        if obs_cov is not None:
+            S += J @ np.asarray(obs_cov, dtype=np.float64) @ np.swapaxes(J, -1, -2)
+        r = sd - self.mean_sd[t]
+        m = np.einsum("ki,kij,kj->k", r, np.linalg.inv(S), r)
+        return -0.5 * m - np.log(2 * np.pi) - 0.5 * np.log(np.linalg.det(S)) + np.log(detj)
+
+
+@dataclass
+class RationalMixture:
+    """Σ_r p(r) · RationalDensity_r over the route posterior's candidate paths."""
+
+    weights: np.ndarray
+    densities: list
+    paths: list
+
+    def sample(self, n, rng):
+        """n draws mixed over the routes: xy (n, F, 2), route index per draw (n,), clipped share."""
+        counts = rng.multinomial(n, self.weights)
+        xy, which, clipped = [], [], 0.0
+        for k, (c, dens) in enumerate(zip(counts, self.densities)):
+            if c:
+                _, pts, cl = dens.sample(int(c), rng)
+                xy.append(pts)
+                which.append(np.full(c, k))
+                clipped += cl * c
+        return np.concatenate(xy), np.concatenate(which), clipped / max(n, 1)
+
+    def logpdf_xy(self, t, xy, obs_cov=None):
+        """log Σ_r p(r) p_r(xy) at step ``t`` for points (K, 2) -> (K,)."""
+        parts = [np.log(w) + d.logpdf_xy(t, xy, path, obs_cov)
+                 for w, d, path in zip(self.weights, self.densities, self.paths) if w > 0]
+        return logsumexp(np.stack(parts), axis=0)
+
+
+def candidate_routes(route_probs, mass=0.95, max_routes=3):
+    """Indices and renormalised weights of the most probable routes that hold ``mass`` of the posterior."""
+    order = np.argsort(route_probs)[::-1]
+    cum = np.cumsum(route_probs[order])
+    k = int(min(max_routes, np.searchsorted(cum, mass) + 1))
+    idx = order[:k]
+    w = route_probs[idx]
+    return idx, w / w.sum()

@@ -1,0 +1,86 @@
+"""Predictive densities of the pred's next observed position, one per hypothesis.
+
+The regime posterior (:mod:`~particlepred.smc.regime`) scores each new observation under the
+densities the last step's output was made of, so ρ learns from the same distributions the
+filter outputs:
+
+- rational: the Laplace density around the MPC optimum, mixed over the candidate routes
+  (:class:`~particlepred.planning.density.RationalMixture`);
+- learned: a Gaussian kernel density of the kept CVAE samples, with the weights they carry in
+  the output (:class:`LearnedDensity`), its bandwidth chosen on validation;
+- null: a constant-acceleration KF Gaussian whose spread per step is calibrated on validation
+  (:class:`NullDensity`), the reference a rational hypothesis has to beat: any second, broad
+  density in the same role.
+
+Every density takes the observation's own position covariance (a tracker's), which is added.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import logsumexp
+
+
+def _gauss_logpdf(r, S):
+    """log N(r; 0, S) for residuals (..., 2) and a covariance (2, 2) or (..., 2, 2)."""
+    Si = np.linalg.inv(S)
+    m = np.einsum("...i,...ij,...j->...", r, Si, r)
+    return -0.5 * m - np.log(2 * np.pi) - 0.5 * np.log(np.linalg.det(S))
+
+
+@dataclass
+class LearnedDensity:
+    """Σ_k w_k N(x; x_k,t, h² I + Σ_obs) over K samples.
+
+    Attributes
+    ----------
+    xy : ndarray (K, F, 2)
+    weights : ndarray (K,)
+        Normalised.
+    bandwidth_m : float
+    """
+
+    xy: np.ndarray
+    weights: np.ndarray
+    bandwidth_m: float
+
+    def logpdf_xy(self, t, pts, obs_cov=None):
+        """Log density at step ``t`` (0-based) of points (P, 2) -> (P,)."""
+        S = self.bandwidth_m**2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
+        r = np.asarray(pts, dtype=np.float64)[:, None, :] - self.xy[None, :, t]
+        with np.errstate(divide="ignore"):
+            lw = np.log(self.weights)
+        return logsumexp(_gauss_logpdf(r, S) + lw, axis=1)
+
+
+@dataclass
+class NullDensity:
+    """N(x; KF-CA_t, σ_t² I + Σ_obs): the KF-CA extrapolation with a spread calibrated per step.
+
+    Attributes
+    ----------
+    mean : ndarray (F, 2)
+    sigma : ndarray (F,)
+    """
+
+    mean: np.ndarray
+    sigma: np.ndarray
+
+    def logpdf_xy(self, t, pts, obs_cov=None):
+        S = self.sigma[t] ** 2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
+        return _gauss_logpdf(np.asarray(pts, dtype=np.float64) - self.mean[t], S)
+
+    def sample(self, n, rng):
+        """n trajectories (n, F, 2): one standard-normal offset per draw, scaled by each step's σ,
+        so a draw is a smooth trajectory, not white noise around the mean."""
+        eps = rng.standard_normal((n, 1, 2))
+        return self.mean[None] + eps * self.sigma[None, :, None]
+
+
+def calibrate_null_sigma(pred_xy, gt_xy):
+    """σ_t per axis from a point predictor's residuals (W, F, 2) against the truth: its RMS
+    error per axis at each step (fit on validation windows)."""
+    r = np.asarray(pred_xy) - np.asarray(gt_xy)
+    return np.sqrt((r**2).mean(axis=(0, 2)))

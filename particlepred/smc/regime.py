@@ -1,0 +1,228 @@
+"""ρ as a regime: the driver's current mode and its long-run propensity, on one joint grid.
+
+The mode m_t ∈ {R, L} (rational, learned) is a Markov chain: at each model step, with
+probability ε = 1 − exp(−λ·dt) (λ the switching rate per second), the driver redraws its mode
+from its propensity ρ, P(m = R | ρ) = ρ; otherwise it keeps it. The joint posterior over
+(ρ, m) on a grid then answers two questions at two speeds:
+
+- the mode, π_t = P(m_t = R | z_1..t), moves geometrically with evidence: for a fixed ρ,
+  logit π_t = logit π̄_t + log p_R(z_t) − log p_L(z_t) (the two-state filter);
+- the propensity ρ, the property of the driver, learns from how often the mode is R.
+
+One model step is :meth:`RegimePosterior.predict` (the transition, then an optional forgetting
+of the propensity toward its prior) and :meth:`RegimePosterior.update` with the new
+observation's predictive densities under both hypotheses. The log evidence of the observation,
+log Σ p̄(ρ, m) p_m(z), is what ρ₀ and λ are fitted by (on validation streams, never training
+ones: there the CVAE's density is in-sample). Why the old mixture posterior crawled: under
+ρ·L_R + (1 − ρ)·L_L an observation impossible under R still has likelihood (1 − ρ)·L_L, so
+the posterior multiplies by (1 − ρ) each step and its mean falls as 1/(k + 2).
+
+The prior on ρ is a Beta with mean ρ₀ and ``concentration`` a + b (2 with ρ₀ = 0.5 is uniform);
+the first mode is drawn from it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import beta as beta_dist
+
+MIN_SWITCH_RATE = 0.05  # per second: a driver who changes mode is followed within a few steps
+
+
+class RegimePosterior:
+    """Joint grid posterior over the propensity ρ and the current mode.
+
+    Parameters
+    ----------
+    rho0 : float
+        Prior mean of ρ, in (0, 1).
+    switch_rate : float
+        λ, mode redraws per second, >= :data:`MIN_SWITCH_RATE`.
+    dt : float
+        Model step, s.
+    concentration : float
+        a + b of the Beta prior on ρ.
+    forgetting : float
+        Per-step forgetting of the propensity toward its prior, in [0, 1).
+    n_grid : int
+    r_max : float
+        Cap of r = π̄ / (1 − π̄) for N_opt.
+    min_share : float
+        Floor of the rational share the filter is asked for, so that the rational hypothesis
+        always has particles (and a density) to be scored by.
+
+    Examples
+    --------
+    >>> post = RegimePosterior(rho0=0.5, switch_rate=0.5)
+    >>> for _ in range(3):
+    ...     post.predict()
+    ...     _ = post.update(np.log(4.0), 0.0)  # each observation 4x likelier under R
+    >>> bool(post.p_rational_now > 0.95), bool(0.5 < post.mean < 0.8)
+    (True, True)
+    """
+
+    def __init__(self, rho0=0.5, switch_rate=0.5, dt=0.2, concentration=2.0, forgetting=0.0, n_grid=101,
+                 r_max=20.0, min_share=0.02):
+        if not (0.0 < rho0 < 1.0):
+            raise ValueError(f"rho0 must be in (0, 1), got {rho0!r}")
+        if not (np.isfinite(switch_rate) and switch_rate >= MIN_SWITCH_RATE):
+            raise ValueError(f"switch_rate must be >= {MIN_SWITCH_RATE} per second, got {switch_rate!r}")
+        if not (0.0 <= forgetting < 1.0):
+            raise ValueError(f"forgetting must be in [0, 1), got {forgetting!r}")
+        if not (np.isfinite(concentration) and concentration > 0 and dt > 0):
+            raise ValueError("concentration and dt must be > 0")
+        self.rho0, self.switch_rate, self.dt = float(rho0), float(switch_rate), float(dt)
+        self.concentration, self.forgetting, self.r_max, self.min_share = concentration, forgetting, r_max, min_share
+        self.rho = (np.arange(n_grid) + 0.5) / n_grid
+        prior = beta_dist.pdf(self.rho, rho0 * concentration, (1 - rho0) * concentration)
+        self.prior_rho = prior / prior.sum()
+        self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
+        self.reset()
+
+    @property
+    def eps(self):
+        """Per-step redraw probability 1 − exp(−λ dt)."""
+        return 1.0 - math.exp(-self.switch_rate * self.dt)
+
+    def reset(self):
+        """Back to the prior (a new pair)."""
+        self.p = self.p0.copy()
+        self.log_evidence = float("nan")
+
+    def _transition(self, p):
+        e, m = self.eps, p.sum(-1)
+        out = np.stack([(1 - e) * p[:, 0] + e * self.rho * m, (1 - e) * p[:, 1] + e * (1 - self.rho) * m], -1)
+        if self.forgetting:
+            out = (1 - self.forgetting) * out + self.forgetting * self.p0
+        return out
+
+    def predict(self):
+        """One model step of the mode chain (and the propensity's forgetting)."""
+        self.p = self._transition(self.p)
+
+    def update(self, log_l_rational, log_l_learned):
+        """Bayes update with the observation's log predictive densities under R and L.
+
+        Returns True when applied; non-finite inputs leave the posterior unchanged (False),
+        and ``log_evidence`` is then NaN.
+        """
+        self.log_evidence = float("nan")
+        lr, ll = float(log_l_rational), float(log_l_learned)
+        if not (np.isfinite(lr) and np.isfinite(ll)):
+            return False
+        m = max(lr, ll)
+        post = self.p * np.array([math.exp(lr - m), math.exp(ll - m)])
+        z = post.sum()
+        if not (z > 0):
+            return False
+        self.log_evidence = float(math.log(z) + m)
+        self.p = post / z
+        return True
+
+    @property
+    def marginal(self):
+        """p(ρ) on the grid (G,)."""
+        return self.p.sum(-1)
+
+    @property
+    def mean(self):
+        """Posterior mean of the propensity ρ."""
+        return float(np.sum(self.rho * self.marginal))
+
+    @property
+    def map(self):
+        return float(self.rho[np.argmax(self.marginal)])
+
+    def credible_interval(self, mass=0.9):
+        """Equal-tailed interval of the propensity's grid posterior."""
+        c = np.cumsum(self.marginal)
+        lo = self.rho[np.searchsorted(c, (1 - mass) / 2)]
+        hi = self.rho[min(np.searchsorted(c, 1 - (1 - mass) / 2), len(c) - 1)]
+        return float(lo), float(hi)
+
+    @property
+    def p_rational_now(self):
+        """P(m_t = R | z_1..t), the current mode."""
+        return float(self.p[:, 0].sum())
+
+    @property
+    def p_rational_next(self):
+        """P(m_{t+1} = R | z_1..t), the predicted mode the next prediction is for."""
+        return float(self._transition(self.p)[:, 0].sum())
+
+    @property
+    def share(self):
+        """The rational share asked of the particle set: the predicted mode, floored."""
+        return float(min(max(self.p_rational_next, self.min_share), self.r_max / (1 + self.r_max)))
+
+    @property
+    def r(self):
+        """r = share / (1 − share) = N_opt / N_s."""
+        s = self.share
+        return float(s / (1.0 - s))
+
+
+def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, **kw):
+    """ρ₀ and λ maximising the summed log evidence of streams of (log p_R, log p_L) pairs.
+
+    Parameters
+    ----------
+    log_l : list of ndarray (K_i, 2)
+        Per stream, each assimilated observation's log predictive density under R and L.
+    rho0_grid, rate_grid : array, optional
+        Candidates (a grid search: the objective is cheap and has few local structures).
+
+    Returns
+    -------
+    (rho0, switch_rate, table) : the best pair and {(rho0, rate): total log evidence}.
+    """
+    rho0_grid = np.linspace(0.05, 0.95, 19) if rho0_grid is None else rho0_grid
+    rate_grid = np.array([0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0]) if rate_grid is None else rate_grid
+    table = {}
+    for r0 in rho0_grid:
+        for lam in rate_grid:
+            post = RegimePosterior(float(r0), float(lam), dt, **kw)
+            tot = 0.0
+            for seq in log_l:
+                post.reset()
+                for lr, ll in seq:
+                    post.predict()
+                    if post.update(lr, ll):
+                        tot += post.log_evidence
+            table[(float(r0), float(lam))] = tot
+    best = max(table, key=table.get)
+    return best[0], best[1], table
+
+
+DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "bandwidth_m": 0.02, "obs_floor_m": 0.005}
+
+
+def settings_path(n_future):
+    """Where the fitted regime settings of a horizon live (``models/regime-ft/regime-1s.json``)."""
+    from particlepred.resources import models_dir
+
+    return models_dir() / "regime-ft" / f"regime-{n_future * 0.2:g}s.json"
+
+
+def pretrained_settings(n_future, rational="irl"):
+    """ρ₀, λ, the learned density's bandwidth, the observation floor and the null's spread for a
+    horizon, as ``particlepred fit-regime`` fitted them on the validation recordings; the
+    built-in :data:`DEFAULTS` where no file is shipped. ``rational="null"`` gives the null
+    hypothesis' own ρ₀ and λ."""
+    import json
+
+    out = dict(DEFAULTS)
+    path = settings_path(n_future)
+    if path.exists():
+        try:
+            obj = json.loads(path.read_text())
+            out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m") if k in obj})
+            src = obj.get("null" if rational == "null" else "irl", {})
+            out.update({k: float(src[k]) for k in ("rho0", "switch_rate") if k in src})
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            from particlepred.errors import DataError
+
+            raise DataError(f"{path}: corrupt regime settings ({type(exc).__name__}: {exc})") from None
+    return out
