@@ -154,7 +154,9 @@ def plot_cost_check(scenes, examples):
 
 
 def plot_rho_history(steps, rho_grid=None, posteriors=None, title=""):
-    """ρ = P(rational) along a stream: mean and 90 % interval, with the grid posterior as an image."""
+    """ρ = P(rational) along a stream: the propensity's mean and 90 % interval over its grid
+    posterior (grey image), the current mode's probability, and (closed loop) green bands where
+    the observation was drawn from the rational hypothesis."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4))
     t = np.array([s["t"] for s in steps])
@@ -164,7 +166,14 @@ def plot_rho_history(steps, rho_grid=None, posteriors=None, title=""):
     lo = [s["rho_ci90"][0] for s in steps]
     hi = [s["rho_ci90"][1] for s in steps]
     ax.fill_between(t, lo, hi, color="tab:blue", alpha=0.2, label="90 % credible interval")
-    ax.plot(t, [s["rho_mean"] for s in steps], "-o", color="tab:blue", ms=3, label="posterior mean of ρ")
+    ax.plot(t, [s["rho_mean"] for s in steps], "-o", color="tab:blue", ms=3, label="propensity ρ, posterior mean")
+    if all("p_rational_now" in s for s in steps):
+        ax.plot(t, [s["p_rational_now"] for s in steps], "-", color="tab:orange", lw=1.5,
+                label="current mode, P(rational now)")
+    if any(s.get("follows") for s in steps):
+        for s in steps:
+            if s.get("follows") == "rational":
+                ax.axvspan(s["t"] - 0.1, s["t"] + 0.1, color="tab:green", alpha=0.08, lw=0)
     ax.set_ylim(0, 1)
     ax.set_xlabel("time in the stream [s]")
     ax.set_ylabel("ρ = P(rational)")
@@ -202,4 +211,29 @@ def plot_corner_cases(result, title=""):
     ax.legend(fontsize=8)
     sc = result["scene"]
     ax.set_title(title or f"corner cases: {sc['file']}, ego {sc['ego_id']}, pred {sc['pred_id']}")
+    return fig
+
+
+def plot_rho_study(result):
+    """The ρ study: end-of-stream ρ over pairs as recorded against learned-model streams (the
+    null), and against the recorded time gap at the cross point, by who went first."""
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    rows = result["pairs"]
+    bins = np.linspace(0, 1, 26)
+    a1.hist([r["recorded"]["rho_final"] for r in rows], bins=bins, alpha=0.6, label="recorded streams")
+    a1.hist([r["learned"]["rho_final"] for r in rows], bins=bins, alpha=0.6, label="streams from the learned model (null)")
+    a1.set_xlabel("ρ at the end of the stream (posterior mean)")
+    a1.set_ylabel("pairs")
+    a1.legend(fontsize=8)
+    for yielded, c, lab in ((True, "tab:blue", "pred first (ego yielded)"), (False, "tab:red", "ego first")):
+        sel = [r for r in rows if r["yielded"] == yielded]
+        a2.scatter([r["time_gap_s"] for r in sel], [r["recorded"]["p_rational_mean"] for r in sel], s=10, c=c,
+                   alpha=0.7, label=lab)
+    a2.set_xlabel("t_ego − t_pred at the cross point [s]")
+    a2.set_ylabel("mean P(rational now) along the stream")
+    a2.set_ylim(0, 1)
+    a2.legend(fontsize=8)
+    fig.suptitle(f"the ρ study over {len(rows)} pairs")
+    fig.tight_layout()
     return fig

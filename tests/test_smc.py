@@ -278,8 +278,7 @@ def test_weights_are_target_over_proposal_per_component(stream, ft_routes):
     for share in (0.2, 0.5, 0.8):
         lw = m.log_weights(lrn, rat, xy_r, which, share)
         c_l = m.mpc.state_costs(lrn.s, lrn.d, rat.problem, terms="safety")
-        c_r = m._rational_costs(rat, xy_r, which, "safety")
-        ref = min(c_l.min(), c_r.min())
+        ref = min(c_l.min(), rat.safety_at_optima.min())
         np.testing.assert_allclose(lw[:n_k], -(c_l - ref) + np.log((1 - share) / n_k), rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(lw[n_k:], np.log(share / 7), rtol=1e-12)
     for kind in ("paper", "copies"):
@@ -305,3 +304,60 @@ def test_the_observation_covariance_widens_both_densities(stream, ft_routes):
     assert wide[1] == pytest.approx(-0.5 * 0.01 / s2 - np.log(2 * np.pi * s2), rel=1e-12)
     assert tight[1] == pytest.approx(-0.5 * 0.01 / 0.02**2 - np.log(2 * np.pi * 0.02**2), rel=1e-12)
     assert wide[1] > tight[1] and wide[0] < tight[0]  # the far one gains, the centred one loses its peak
+
+
+def test_regime_evidence_moves_the_mode_geometrically_and_the_propensity_slowly():
+    from particlepred.smc.regime import RegimePosterior
+
+    post = RegimePosterior(rho0=0.5, switch_rate=0.05)
+    logits = []
+    for _ in range(6):
+        post.predict()
+        assert post.update(np.log(3.0), 0.0)  # each observation 3x likelier under R
+        p = post.p_rational_now
+        logits.append(np.log(p / (1 - p)))
+    # for a fixed rho the two-state filter adds log 3 per step; mixing over rho and the switch
+    # pull it back a little (the switch bounds how sure the mode can get): the logit still grows
+    # by most of log 3 per step at first, geometrically in the odds, not as 1/k
+    steps = np.diff(logits)
+    assert (steps[:3] > 0.6 * np.log(3.0)).all() and logits[-1] > 4.0
+    assert 0.5 < post.mean < post.p_rational_now  # the propensity lags behind the mode
+    assert np.isclose(post.p.sum(), 1.0)
+    # a non-finite likelihood is skipped and flagged
+    before = post.p.copy()
+    assert not post.update(float("nan"), 0.0) and np.isnan(post.log_evidence)
+    np.testing.assert_array_equal(post.p, before)
+    # the predicted mode never falls below the redraw probability times the propensity's floor
+    for _ in range(30):
+        post.predict()
+        post.update(0.0, np.log(50.0))
+    assert post.p_rational_next >= post.eps * post.rho[0] * 0.99
+    with pytest.raises(ValueError):
+        RegimePosterior(switch_rate=0.0)
+    with pytest.raises(ValueError):
+        RegimePosterior(rho0=1.0)
+
+
+def test_fit_regime_recovers_the_switching_rate_and_the_propensity():
+    """Streams simulated from the regime model itself: a driver with propensity rho redraws its
+    mode with probability eps per step; each observation's log-likelihood ratio is +-2 (noisy)
+    by the true mode. The grid fit must land next to the truth."""
+    from particlepred.smc.regime import fit_regime
+
+    rng = np.random.default_rng(0)
+    lam_true, rho_true, dt = 1.0, 0.3, 0.2
+    eps = 1 - np.exp(-lam_true * dt)
+    streams = []
+    for _ in range(150):
+        m = rng.random() < rho_true
+        seq = []
+        for _ in range(40):
+            if rng.random() < eps:
+                m = rng.random() < rho_true
+            llr = (2.0 if m else -2.0) + rng.normal(0, 1.0)
+            seq.append((llr, 0.0))
+        streams.append(np.array(seq))
+    rho0, lam, table = fit_regime(streams, rho0_grid=np.array([0.1, 0.3, 0.5, 0.7]),
+                                  rate_grid=np.array([0.2, 1.0, 5.0]), concentration=20.0)
+    assert lam == 1.0 and rho0 == 0.3
+    assert table[(0.3, 1.0)] > table[(0.7, 1.0)] and table[(0.3, 1.0)] > table[(0.3, 5.0)]

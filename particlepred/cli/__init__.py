@@ -12,7 +12,7 @@ import sys
 
 from particlepred.cli.common import _data_args, _int_at_least
 from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
-from particlepred.cli.filtering import cmd_stream
+from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
 from particlepred.cli.models import cmd_evaluate, cmd_fit_irl, cmd_train
 from particlepred.errors import ParticlepredError
 
@@ -117,6 +117,17 @@ def build_parser():
     p.add_argument("--switch-every", type=_int_at_least(1), default=10,
                    help="with --pred-follows switch: steps per hypothesis, starting rational")
     p.set_defaults(func=cmd_stream)
+
+    p = sub.add_parser("fit-regime", help="fit rho0, the switching rate and the densities' widths on validation streams")
+    _data_args(p, files_required=True)
+    p.add_argument("--model", required=True, help="CVAE model folder")
+    p.add_argument("--irl", required=True, help="IRL cost file of the same horizon")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--out", required=True, help="settings file (.json), e.g. models/regime-ft/regime-1s.json")
+    p.add_argument("--n-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--pair-stride", type=_int_at_least(1), default=1)
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.set_defaults(func=cmd_fit_regime)
 
     from particlepred.experiments.commands import add_parsers
 

@@ -7,40 +7,6 @@ import numpy as np
 from particlepred.cli.common import _load_routes, _scenes_for, write_json
 from particlepred.errors import ParticlepredError
 
-FOLLOWS = ("recorded", "rational", "learned", "switch")
-
-
-def _hypothesis(follows, k, every):
-    """Which hypothesis draws the observation assimilated at step k (k >= 1)."""
-    if follows == "switch":
-        return "rational" if ((k - 1) // every) % 2 == 0 else "learned"
-    return follows
-
-
-def _draw_next(f, hypothesis, rng):
-    """The pred's next position drawn from the last prediction's component ``hypothesis``."""
-    rat, lrn = f._previous
-    if hypothesis == "rational":
-        if hasattr(rat, "densities"):
-            return rat.sample(1, rng)[0][0, 0]
-        return rat.sample(1, rng)[0, 0]
-    k = rng.choice(len(lrn.weights), p=lrn.weights)
-    return lrn.xy[k, 0] + lrn.bandwidth_m * rng.standard_normal(2)
-
-
-def _closed_loop_window(one, hist, dt=0.2):
-    """``one`` (a 1-window SceneSet copy) with the pred's history replaced by ``hist`` (H, 2)."""
-    a = one.arrays
-    a["pred_xy"][0, : len(hist)] = hist
-    v = np.diff(hist, axis=0) / dt
-    a["pred_v"][0, 1 : len(hist)] = v
-    a["pred_v"][0, 0] = v[0]
-    moving = np.hypot(*v[-1]) > 0.2
-    if moving:
-        a["pred_psi"][0, len(hist) - 1] = np.arctan2(v[-1, 1], v[-1, 0])
-    return one
-
-
 def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=0, quiet=False, forgetting=0.0,
                  rho0=None, switch_rate=None, follows="recorded", switch_every=10, **filter_kw):
     """Run the filter along one pair of ``scenes`` (default: the longest stream); ``filter_kw``
@@ -65,33 +31,24 @@ def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=
     ratio = RegimePosterior(d["rho0"] if rho0 is None else rho0, d["switch_rate"] if switch_rate is None else switch_rate,
                             forgetting=forgetting)
     f = PredictionFilter(pred, CostModel.load(cost_path), rs, n_particles=n_particles, seed=seed, ratio=ratio, **filter_kw)
-    rng = np.random.default_rng(seed + 1)
-    H = scenes.n_hist
-    hist = None
-    steps, posts = [], []
-    for k, w in enumerate(ws):
-        one = scenes.take(np.array([w]))
-        who = None
-        if follows != "recorded" and k:
-            who = _hypothesis(follows, k, switch_every)
-            hist = np.concatenate([hist[1:], _draw_next(f, who, rng)[None]], 0)
-            one = _closed_loop_window(one, hist)
-        elif follows != "recorded":
-            hist = one.arrays["pred_xy"][0, :H].copy()
-        r = f.step(one, 0, ego_plan=scenes.ego_xy[w, H:])
+    from particlepred.experiments.streams import stream_pair
+
+    results, who = stream_pair(f, scenes, ws, follows, switch_every, np.random.default_rng(seed + 1))
+    steps = []
+    for w, r, h in zip(ws, results, who):
         step = {"t": round(float(scenes.t0[w] - scenes.t0[ws[0]]) * 0.1, 6), "rho_mean": r.rho_mean,
                 "rho_ci90": list(r.rho_ci90), "p_rational_now": r.p_rational_now, "r": r.r, "n_s": r.n_s,
                 "n_opt": r.n_opt, "rational_share": r.rational_share, "ess": r.ess,
                 "collision_rate": r.collision_rate, "widened": r.widened, "mpc_fallback": r.mpc_fallback,
                 "log_l": [None if not np.isfinite(v) else float(v) for v in r.log_l]}
         if follows != "recorded":
-            step["follows"] = who
+            step["follows"] = h
         steps.append(step)
-        posts.append(f.ratio.marginal.copy() if hasattr(f.ratio, "marginal") else np.array([r.rho_mean]))
         if not quiet:
             print(f"  t={step['t']:4.1f} s  rho {r.rho_mean:.3f} [{r.rho_ci90[0]:.3f}, {r.rho_ci90[1]:.3f}]  "
                   f"P(R now) {r.p_rational_now:.3f}  N_s {r.n_s:4d}  N_R {r.n_opt:4d}  ESS {r.ess:7.1f}  "
-                  f"collision {r.collision_rate:.3f}" + (f"  follows {who}" if who else ""))
+                  f"collision {r.collision_rate:.3f}" + (f"  follows {h}" if h else ""))
+    posts = [r.rho_posterior for r in results]
     out = {"file": scenes.meta["files"][int(chosen[0])], "ego_id": int(chosen[1]), "pred_id": int(chosen[2]),
            "rho0": ratio.rho0, "switch_rate": ratio.switch_rate, "pred_follows": follows, "steps": steps}
     return out, posts
@@ -134,3 +91,51 @@ def cmd_stream(args):
     if args.figure:
         save_figure(plot_rho_history(out["steps"], posteriors=posts,
                                      title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}"), args.figure)
+
+
+def cmd_fit_regime(args):
+    """ρ₀ and λ (for the IRL rational hypothesis and for the null), the learned density's
+    bandwidth and the null's spread, all on the given (validation) recordings."""
+    import json
+    import os
+
+    from particlepred._atomic import atomic_path
+    from particlepred.evaluation.filter_eval import evaluate_filter
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.kinematics import kf_ca
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.irl import CostModel
+    from particlepred.smc.densities import calibrate_null_sigma
+    from particlepred.smc.regime import fit_regime
+
+    pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    sc = _scenes_for(files, rs, pred.n_future)
+    if sc.n_windows == 0:
+        raise ParticlepredError("no interacting pairs in the selected recordings")
+    a, H, F = sc.arrays, sc.n_hist, pred.n_future
+    sigma = calibrate_null_sigma(kf_ca(a["pred_xy"][:, :H], a["pred_v"][:, 0], F, pred.kf[0]), a["pred_xy"][:, H : H + F])
+    grid = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05)
+    # INTERACTION's positions are smoothed: 1 mm of observation noise, added to any tracker's own
+    kw = dict(n_particles=args.n_particles, seed=args.seed, pair_stride=args.pair_stride, null_sigma_m=sigma,
+              obs_sigma_m=0.001)
+    bw = evaluate_filter(pred, cost, sc, rs, methods=("filter",), bandwidths=grid, **kw)["log_l_learned_by_bandwidth"]
+    h = float(max(bw, key=bw.get))
+    ev = evaluate_filter(pred, cost, sc, rs, methods=("filter", "filter_null_rational"), bandwidth_m=h, **kw)
+    out = {"format": "particlepred-regime-1", "horizon_s": round(F * 0.2, 6), "bandwidth_m": h,
+           "obs_floor_m": 0.001, "null_sigma_m": sigma.tolist(), "bandwidth_loglik": bw}
+    for name, key in (("irl", "filter"), ("null", "filter_null_rational")):
+        streams = [np.array(s).reshape(-1, 2) for s in ev["log_l"][key] if len(s)]
+        rho0, lam, table = fit_regime(streams)
+        out[name] = {"rho0": rho0, "switch_rate": lam, "log_evidence_total": table[(rho0, lam)],
+                     "n_steps": int(sum(len(s) for s in streams))}
+    out.update(scenario=args.scenario, files=[os.path.basename(f)[:-4] for f in files], model=str(args.model),
+               irl_cost=str(args.irl), command="particlepred " + " ".join(args.argv))
+    with atomic_path(args.out) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(out, fh, indent=2)
+            fh.write("\n")
+    print(f"bandwidth {h} m; irl: rho0 {out['irl']['rho0']:.2f}, switch rate {out['irl']['switch_rate']:g}/s; "
+          f"null: rho0 {out['null']['rho0']:.2f}, switch rate {out['null']['switch_rate']:g}/s -> {args.out}")

@@ -120,11 +120,14 @@ def cmd_evaluate(args):
     if args.filter:
         from particlepred.evaluation.filter_eval import evaluate_filter
 
+        from particlepred.evaluation.filter_eval import METHODS
+
         fe = evaluate_filter(pred, cost_model, scenes, rs, n_particles=args.filter_particles, seed=args.seed,
                              pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma)
-        result["methods"]["filter"], result["methods"]["filter_learned_only"] = fe["filter"], fe["learned"]
+        for name in METHODS:
+            result["methods"][name] = fe[name]
         result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"], "obs_sigma_m": args.obs_sigma,
-                                    "log_evidence_per_step": fe["log_evidence_per_step"]}
+                                    "evidence_gain": fe["evidence_gain"]}
     if args.json:
         write_json(result, args.json)
     if args.card:
@@ -144,11 +147,12 @@ def cmd_evaluate(args):
         print(f"   mpc: RMSE at {horizon:g} s pred {m['mpc']['rmse']['pred'][-1]:.3f} m; collision-free {cc['optimum_collision_free']:.4f}, "
               f"C(opt) <= C(gt) {cc['optimum_cost_le_truth']:.4f}, C(gt) < C(colliding) {cc['truth_lt_colliding']}, "
               f"median solve {cc['median_solve_ms']:.1f} ms")
-    for name in ("filter", "filter_learned_only"):
+    for name in ("filter", "filter_learned_only", "filter_null_rational"):
         if name in m:
             f = m[name]
             print(f"{name}: RMSE at {horizon:g} s pred {f['rmse']['pred'][-1]:.3f} m, expected ADE {f['expected_ade']:.3f} m, "
-                  f"minADE6 {f['min_ade']['pred']:.3f} m, collision rate {f['collision_rate']:.4f}, mean rho {f['rho_mean']:.3f}")
+                  f"minADE6 {f['min_ade']['pred']:.3f} m, collision rate {f['collision_rate']:.4f}, mean rho {f['rho_mean']:.3f}, "
+                  f"log evidence {f['log_evidence_per_step']}")
     print(f"{result['n_windows']} windows")
 
 

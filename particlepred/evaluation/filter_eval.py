@@ -1,60 +1,166 @@
 """The prediction filter on held-out recordings, streamed pair by pair as it runs online.
 
-Each (ego, pred) pair's windows are stepped in time order by one filter with the ρ posterior
-(``"filter"``) and, with the same seed, by the same filter at r = 0 (``"learned"``: the CVAE
-conditioned on the plan, the filter's pure-learning part), the ego's recorded future being its
-plan. Both are scored on the pred against its recorded future: RMSE of the resampled set's
-mean, the set's expected ADE, minADE / minFDE over 6 particles drawn from it, and the
-collision rate of the set against the plan. This measures what the rational particles cost
-in accuracy on real traffic, where no recorded future collides.
+Each (ego, pred) pair's windows are stepped in time order, the ego's recorded future being its
+plan, by three filters with the same per-pair seed:
+
+- ``filter``: the regime posterior over ρ with the IRL/MPC rational density;
+- ``filter_learned_only``: r = 0, the CVAE conditioned on the plan (the filter's learned part);
+- ``filter_null_rational``: the same ρ machinery with the rational density replaced by a KF-CA
+  Gaussian of calibrated spread (:class:`~particlepred.smc.densities.NullDensity`): whether
+  the IRL/MPC adds information, or whether any second, broad density would do as well.
+
+Scored on the pred against its recorded future: RMSE of the resampled set's mean, the set's
+expected ADE, minADE / minFDE over 6 particles drawn from it, the collision rate against the
+plan, ``log_evidence_per_step`` (the mean log predictive density of each new observation under
+the method's own predictive distribution: the regime mixture, or the learned density alone),
+and over the whole horizon the energy score of the set and the coverage of its 90 % region per
+step (the sample-covariance ellipse of the set's positions at that step). Every metric is also
+given on the ``interacting`` windows: a recorded footprint gap under 3 m within the horizon,
+or a learned sample colliding with the plan.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from particlepred.evaluation.metrics import min_ade_fde, rmse_table
+from particlepred.evaluation.metrics import min_ade_fde, path_heading, rmse_table
+from particlepred.geometry.footprint import min_gap
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
 
+METHODS = ("filter", "filter_learned_only", "filter_null_rational")
+CHI2_2_90 = 4.605170185988091
 
-def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, seed=0, pair_stride=1, **filter_kw):
-    """Stream every ``pair_stride``-th pair of ``scenes``; returns ``{"filter": ..., "learned": ...,
-    "n_pairs", "n_windows", "log_evidence_per_step"}``, each method with ``rmse``/``rmse_std``
-    (pred), ``expected_ade``, ``min_ade``/``min_fde`` (K = 6), ``collision_rate``, ``rho_mean``
-    and ``rho_final_median``. A gap in a pair's windows restarts its stream.
-    ``log_evidence_per_step`` is the filter's mean log density of each new observation under
-    its ρ mixture: how well the ρ likelihood kernel explains the streams (the criterion
-    ``obs_sigma_m`` was chosen by)."""
+
+def pair_seed(seed, key):
+    """A seed per pair (recording, ego, pred), so a stride or a shard gives the same numbers."""
+    return int(np.random.SeedSequence([int(seed)] + [int(k) for k in key]).generate_state(1)[0])
+
+
+def energy_score(samples, truth, rng, m=200):
+    """Energy score of trajectories (N, F, 2) against the truth (F, 2), on ``m`` of them."""
+    x = samples[rng.choice(len(samples), min(m, len(samples)), replace=False)].reshape(-1, truth.size)
+    y = truth.reshape(-1)
+    a = np.linalg.norm(x - y, axis=1).mean()
+    b = np.linalg.norm(x[:, None] - x[None], axis=-1).mean()
+    return float(a - 0.5 * b)
+
+
+def coverage90(samples, truth):
+    """Per step, whether the truth lies in the set's 90 % sample-covariance ellipse (F,)."""
+    out = np.zeros(truth.shape[0], bool)
+    for t in range(truth.shape[0]):
+        c = np.cov(samples[:, t].T) + 1e-8 * np.eye(2)
+        r = truth[t] - samples[:, t].mean(0)
+        out[t] = r @ np.linalg.solve(c, r) <= CHI2_2_90
+    return out
+
+
+def _summary(rows, idx):
+    if not len(idx):
+        return {"n_windows": 0}
+    pick = lambda k: [rows[k][i] for i in idx]  # noqa: E731
+    rmse, rmse_std = rmse_table(np.array(pick("mean")), np.array(pick("gt")))
+    made, mfde = min_ade_fde(np.array(pick("six")), np.array(pick("gt")), k=6)
+    ev = [v for v in pick("evidence") if np.isfinite(v)]
+    return {"n_windows": int(len(idx)), "rmse": {"pred": rmse}, "rmse_std": {"pred": rmse_std},
+            "expected_ade": float(np.mean(pick("eade"))), "min_ade": {"pred": made}, "min_fde": {"pred": mfde},
+            "collision_rate": float(np.mean(pick("coll"))),
+            "log_evidence_per_step": float(np.mean(ev)) if ev else None, "n_evidence_steps": len(ev),
+            "energy_score": float(np.mean(pick("es"))), "coverage90": np.mean(pick("cov"), axis=0).tolist(),
+            "rho_mean": float(np.mean(pick("rho"))), "rational_share": float(np.mean(pick("share")))}
+
+
+def _bootstrap(per_pair_a, per_pair_b, rng, n_boot=2000):
+    """Paired bootstrap over pairs of the difference of mean evidence per step: (mean, lo, hi)."""
+    keys = [k for k in per_pair_a if k in per_pair_b and len(per_pair_a[k])]
+    da = np.array([np.sum(np.array(per_pair_a[k]) - np.array(per_pair_b[k])) for k in keys])
+    n = np.array([len(per_pair_a[k]) for k in keys])
+    if not len(keys):
+        return None
+    draws = rng.integers(0, len(keys), (n_boot, len(keys)))
+    stats = da[draws].sum(1) / n[draws].sum(1)
+    return {"mean": float(da.sum() / n.sum()), "ci95": [float(np.quantile(stats, 0.025)), float(np.quantile(stats, 0.975))],
+            "n_pairs": len(keys)}
+
+
+def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, seed=0, pair_stride=1,
+                    methods=METHODS, bandwidths=(), **filter_kw):
+    """Stream every ``pair_stride``-th pair of ``scenes`` through each method.
+
+    Returns
+    -------
+    dict
+        One entry per method (metrics of :func:`_summary`, with ``interacting`` inside), and
+        ``n_pairs``, ``n_windows``, ``evidence_gain`` (paired bootstrap of the filter's log
+        evidence per step over each other method's), ``log_l`` (per method with a regime, per
+        pair: the (log p_R, log p_L) pairs of every assimilated observation, for fitting ρ₀ and
+        λ) and, with ``bandwidths``, ``log_l_learned_by_bandwidth``.
+    """
     a, H = scenes.arrays, scenes.n_hist
+    F = predictor.n_future
     pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
-    rng = np.random.default_rng(seed)
-    out, evidence = {}, []
-    for name in ("filter", "learned"):
-        mean_xy, gt_xy, six, eade, coll, rho, rho_last = [], [], [], [], [], [], []
+    out, per_pair, log_l, by_bw = {}, {}, {}, {float(h): [] for h in bandwidths}
+    interacting = None
+    for name in methods:
+        rows = {k: [] for k in ("mean", "gt", "six", "eade", "coll", "evidence", "es", "cov", "rho", "share")}
+        inter, per_pair[name], log_l[name] = [], {}, []
         for pk in pairs:
             ws = scenes.pair_windows(pk)
-            ratio = FixedRatio(0.0) if name == "learned" else None
-            f = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, ratio=ratio, seed=seed, **filter_kw)
+            ps = pair_seed(seed, pk)
+            rng = np.random.default_rng(ps)
+            kw = dict(filter_kw)
+            if name == "filter_learned_only":
+                kw["ratio"] = FixedRatio(0.0)
+            if name == "filter_null_rational":
+                kw["rational"] = "null"
+            f = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=ps, **kw)
+            key = tuple(int(v) for v in pk)
+            per_pair[name][key], seq = [], []
             for k, w in enumerate(ws):
                 if k and a["t0"][w] - a["t0"][ws[k - 1]] != 2:  # not the next 0.2 s (t0 in 10 Hz frames)
                     f.reset()
-                r = f.step(scenes, w, ego_plan=a["ego_xy"][w, H:])
-                if name == "filter" and r.ratio_updated:
-                    evidence.append(r.log_evidence)
-                gt = a["pred_xy"][w, H:]
-                mean_xy.append(r.pred_xy.mean(0))
-                gt_xy.append(gt)
-                six.append(r.pred_xy[rng.choice(len(r.pred_xy), 6, replace=False)])
-                eade.append(float(np.hypot(*(r.pred_xy - gt).transpose(2, 0, 1)).mean()))
-                coll.append(r.collision_rate)
-                rho.append(r.rho_mean)
-            rho_last.append(r.rho_mean)
-        rmse, rmse_std = rmse_table(np.array(mean_xy), np.array(gt_xy))
-        made, mfde = min_ade_fde(np.array(six), np.array(gt_xy), k=6)
-        out[name] = {"rmse": {"pred": rmse}, "rmse_std": {"pred": rmse_std}, "expected_ade": float(np.mean(eade)),
-                     "min_ade": {"pred": made}, "min_fde": {"pred": mfde}, "collision_rate": float(np.mean(coll)),
-                     "rho_mean": float(np.mean(rho)), "rho_final_median": float(np.median(rho_last))}
-    out.update(n_pairs=int(len(pairs)), n_windows=int(len(gt_xy)),
-               log_evidence_per_step=float(np.mean(evidence)) if evidence else None)
+                if by_bw and name == "filter" and f._previous is not None:
+                    obs = a["pred_xy"][w, H - 1]
+                    lrn = f._previous[1]
+                    floor = f.model.obs_floor_m**2 * np.eye(2)  # scored as the filter scores it
+                    for h in by_bw:
+                        by_bw[h].append(float(type(lrn)(lrn.xy, lrn.weights, h).logpdf_xy(0, obs[None], floor)[0]))
+                r = f.step(scenes, w, ego_plan=a["ego_xy"][w, H : H + F])
+                if np.isfinite(r.log_l).all():
+                    seq.append(r.log_l)
+                    ev = r.log_l[1] if name == "filter_learned_only" else r.log_evidence
+                else:
+                    ev = float("nan")
+                if np.isfinite(ev):
+                    per_pair[name][key].append(ev)
+                gt = a["pred_xy"][w, H : H + F]
+                rows["mean"].append(r.pred_xy.mean(0))
+                rows["gt"].append(gt)
+                rows["six"].append(r.pred_xy[rng.choice(len(r.pred_xy), 6, replace=False)])
+                rows["eade"].append(float(np.hypot(*(r.pred_xy - gt).transpose(2, 0, 1)).mean()))
+                rows["coll"].append(r.collision_rate)
+                rows["evidence"].append(ev)
+                rows["es"].append(energy_score(r.pred_xy, gt, rng))
+                rows["cov"].append(coverage90(r.pred_xy, gt))
+                rows["rho"].append(r.rho_mean)
+                rows["share"].append(r.rational_share)
+                if interacting is None or name == methods[0]:
+                    g = min_gap(gt, path_heading(a["pred_xy"][w, H - 1 : H + F], a["pred_psi"][w, H - 1]),
+                                *a["pred_dims"][w], a["ego_xy"][w, H : H + F],
+                                path_heading(a["ego_xy"][w, H - 1 : H + F], a["ego_psi"][w, H - 1]), *a["ego_dims"][w])
+                    inter.append(bool(g < 3.0 or r.collision_rate_learned > 0))
+            log_l[name].append(np.array(seq).reshape(-1, 2).tolist())
+        if interacting is None:
+            interacting = np.array(inter, bool)
+        all_idx = np.arange(len(rows["gt"]))
+        out[name] = _summary(rows, all_idx)
+        out[name]["interacting"] = _summary(rows, np.flatnonzero(interacting))
+    rng = np.random.default_rng(seed)
+    gains = {other: _bootstrap(per_pair["filter"], per_pair[other], rng) for other in methods
+             if other != "filter" and "filter" in methods}
+    out.update(n_pairs=int(len(pairs)), n_windows=int(len(interacting)), evidence_gain=gains, log_l=log_l)
+    if by_bw:
+        out["log_l_learned_by_bandwidth"] = {str(h): float(np.mean(v)) for h, v in by_bw.items()}
     return out
+

@@ -1,8 +1,10 @@
-"""The ``ratio-sweep`` and ``corner-cases`` subcommands of the ``particlepred`` console command."""
+"""The ``ratio-sweep``, ``corner-cases`` and ``rho-study`` subcommands of the ``particlepred`` console command."""
 
 from __future__ import annotations
 
 import os
+
+import numpy as np
 
 from particlepred.errors import ParticlepredError
 from particlepred.resources import data_dir, models_dir
@@ -78,11 +80,37 @@ def cmd_corner_cases(args):
         save_figure(plot_corner_cases(out), args.figure)
 
 
+def cmd_rho_study(args):
+    """The end-of-stream ρ of every pair, as recorded and on streams the learned model generates."""
+    from particlepred.cli.common import write_json
+    from particlepred.experiments.streams import rho_study
+    from particlepred.smc.filter import PredictionFilter
+    from particlepred.viz import plot_rho_study, save_figure
+
+    rs, scenes, pred, cost = _inputs(args)
+    if scenes.n_windows == 0:
+        raise ParticlepredError("no interacting pairs in the selected recordings")
+    rows = rho_study(lambda s: PredictionFilter(pred, cost, rs, n_particles=args.n_particles, seed=s,
+                                                weighting=args.weighting), scenes, seed=args.seed)
+    out = {"scenario": args.scenario, "files": sorted(scenes.meta["files"]), "pairs": rows}
+    for mode in ("recorded", "learned"):
+        v = [r[mode]["rho_final"] for r in rows]
+        out[f"rho_final_{mode}"] = {"median": float(np.median(v)), "p10": float(np.quantile(v, 0.1)),
+                                    "p90": float(np.quantile(v, 0.9)), "mean": float(np.mean(v))}
+        print(f"  {mode:>8}: final rho median {out[f'rho_final_{mode}']['median']:.3f} "
+              f"[p10 {out[f'rho_final_{mode}']['p10']:.3f}, p90 {out[f'rho_final_{mode}']['p90']:.3f}] over {len(v)} pairs")
+    if args.json:
+        write_json(out, args.json)
+    if args.figure:
+        save_figure(plot_rho_study(out), args.figure)
+
+
 def add_parsers(sub, data_args, int_at_least):
-    """Register both subcommands on the ``particlepred`` parser."""
+    """Register the experiment subcommands on the ``particlepred`` parser."""
     for name, func, help_ in (
         ("ratio-sweep", cmd_ratio_sweep, "collision rate of the filter against a fixed r (paper Fig. 6)"),
         ("corner-cases", cmd_corner_cases, "the four constant-speed ego corner cases (paper Sec. IV-B-3)"),
+        ("rho-study", cmd_rho_study, "end-of-stream rho of every pair, as recorded and on learned-model streams"),
     ):
         p = sub.add_parser(name, help=help_)
         data_args(p, required=False)
@@ -91,8 +119,8 @@ def add_parsers(sub, data_args, int_at_least):
         p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
         p.add_argument("--n-particles", type=int_at_least(10), default=1000)
         p.add_argument("--seed", type=int_at_least(0), default=0)
-        p.add_argument("--weighting", choices=["tempered", "paper"], default="tempered",
-                       help="particle weights exp(-rho C) (default) or the paper's exp(-C)")
+        p.add_argument("--weighting", choices=["mixture", "paper", "tempered", "copies"], default="mixture",
+                       help="particle weights: target over proposal (default), the paper's exp(-C), exp(-rho C_safe) or copies alone")
         p.add_argument("--json", help="write the results here")
         p.add_argument("--figure", help="PNG of the results")
         if name == "ratio-sweep":
@@ -101,7 +129,7 @@ def add_parsers(sub, data_args, int_at_least):
             p.add_argument("--max-windows", type=int_at_least(1), help="only the first (hardest) windows")
             p.add_argument("--stride", type=int_at_least(1),
                            help="with --ego recorded: every n-th window instead of the corner-case candidates")
-        else:
+        elif name == "corner-cases":
             p.add_argument("--rank", type=int_at_least(0), default=0, help="which candidate scene (0: hardest)")
             p.add_argument("--one-scene", action="store_true", help="skip the summary over every candidate scene")
         p.set_defaults(func=func)

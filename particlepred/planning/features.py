@@ -110,20 +110,25 @@ class PlanProblem:
     def n(self):
         return len(self.s_nom)
 
+    def _cached(self, key, fn):
+        if key not in self.cache:
+            self.cache[key] = fn()
+        return self.cache[key]
+
     @property
     def v_nom(self):
         """Nominal speed along the path (F,)."""
-        return np.diff(self.s_nom, prepend=self.s0) / self.dt
+        return self._cached("v_nom", lambda: np.diff(self.s_nom, prepend=self.s0) / self.dt)
 
     @property
     def w_nom(self):
         """Nominal lateral speed (F,)."""
-        return np.diff(self.d_nom, prepend=self.d0) / self.dt
+        return self._cached("w_nom", lambda: np.diff(self.d_nom, prepend=self.d0) / self.dt)
 
     @property
     def a_nom(self):
         """Nominal acceleration along the path (F,)."""
-        return np.diff(self.v_nom, prepend=self.v0) / self.dt
+        return self._cached("a_nom", lambda: np.diff(self.v_nom, prepend=self.v0) / self.dt)
 
 
 @lru_cache(maxsize=64)

@@ -5,9 +5,10 @@ functions of the controls, :data:`~particlepred.planning.features.REGISTRY`) and
 a QP whose matrix is fixed per cost: by default it is set up once on OSQP's own API and each
 solve only updates the linear term and the bounds; the same QP is also kept as a cvxpy problem
 in DPP form (square-rooted weights as constants, the problem's offsets as Parameters), the
-readable reference. The non-convex interaction term is handled by sequential convex
-programming: linearise it at the current iterate, add a proximal term and a trust region,
-solve, keep the step if the true cost fell, otherwise shrink the region.
+readable reference. The non-convex interaction and collision terms are handled by sequential
+convex programming: linearise them at the current iterate, add a tiny proximal term and a
+trust region (1 to start, doubled after an accepted step, halved after a rejected one), solve,
+keep the step if the true cost fell.
 
 Bounds, on the absolute controls: braking up to 4 m/s² (the paper's), accelerating up to
 2.5 m/s², |lateral speed| <= 1 m/s, v >= 0. Each box bound is widened to include the nominal's
@@ -49,6 +50,12 @@ class MPCResult:
 
 def bounds(p):
     """(lo, hi) on x = (u_a, u_w) (2F,), and the lower bound of dt·cumsum(u_a) (F,) that keeps v >= 0."""
+    if "bounds" not in p.cache:
+        p.cache["bounds"] = _bounds(p)
+    return p.cache["bounds"]
+
+
+def _bounds(p):
     a, w = p.a_nom, p.w_nom
     lo = np.concatenate([np.minimum(A_MIN - a, 0.0), np.minimum(-W_MAX - w, 0.0)])
     hi = np.concatenate([np.maximum(A_MAX - a, 0.0), np.maximum(W_MAX - w, 0.0)])
@@ -150,8 +157,10 @@ class MPC:
         self.max_iter, self.backend, self.tol = max_iter, backend, tol
         self.cost = cost_model.cost
         self.Hq = self.cost.quad_hessian(self.F, self.dt)
-        # proximal weight: keeps each subproblem strictly convex and the step local
-        self.rho = 1e-3 * max(float(np.trace(self.Hq)) / (2 * self.F), 1.0)
+        # a tiny proximal weight keeps each subproblem strictly convex even where habit weights
+        # sit at their floor; the trust region keeps the step local (a larger proximal term
+        # only slows the SCP down: 8 iterations instead of 2 on the embedded windows)
+        self.rho = 1e-6 * max(float(np.trace(self.Hq)) / (2 * self.F), 1.0)
         self.sub = (_OSQPSubproblem(self.Hq, self.F, self.dt, self.rho) if backend == "osqp" else
                     _CvxpySubproblem(self.cost.names, self.cost.w_quad, self.F, self.dt, self.rho, solver))
 
@@ -204,7 +213,7 @@ class MPC:
             x = np.zeros(2 * self.F) if u0 is None or not self.feasible(u0, p) else to_block(u0)
             best = x
             best_c, best_g = self._cost_grad(best, p)
-            delta, status, it = 10.0, "optimal", 0
+            delta, status, it = 1.0, "optimal", 0
             for it in range(1, self.max_iter + 1):
                 cand, st = self._subsolve(best, best_g, p, delta)
                 if cand is None:
@@ -220,6 +229,7 @@ class MPC:
                     best, best_c, best_g = cand, c, g
                     if 0 <= gain < self.tol * max(1.0, abs(c)):
                         break
+                    delta = min(2.0 * delta, 10.0)  # the model was good: trust it further
                 else:
                     delta *= 0.5
                     if delta < 1e-4:

@@ -62,6 +62,7 @@ class StepResult:
     p_rational_now: float = float("nan")  # the mode's probability after this observation
     log_l: tuple = (float("nan"), float("nan"))  # (log p_R, log p_L) of this step's observation
     rational_share: float = 0.0  # share of rational draws in the resampled set
+    rho_posterior: np.ndarray = None  # p(rho) on the regime posterior's grid (G,), a copy
 
 
 class PredictionFilter:
@@ -94,6 +95,8 @@ class PredictionFilter:
         The rational hypothesis, or a KF-CA Gaussian of calibrated spread in its role.
     bandwidth_m : float, optional
         Kernel width of the learned density (default from ``models/regime-ft/``).
+    null_sigma_m : array (F,), optional
+        The null hypothesis' spread per step (default from ``models/regime-ft/``).
 
     Examples
     --------
@@ -111,10 +114,10 @@ class PredictionFilter:
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
                  seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=None, temperature=1.0,
-                 weighting="mixture", rational="irl", bandwidth_m=None):
+                 weighting="mixture", rational="irl", bandwidth_m=None, null_sigma_m=None):
         d = pretrained_settings(predictor.n_future, rational)
         self.model = PairModel(predictor, cost_model, routeset, n_particles, keep_tol_m, min_survivors, weighting,
-                               temperature, rational, d.get("null_sigma_m"),
+                               temperature, rational, d.get("null_sigma_m") if null_sigma_m is None else null_sigma_m,
                                d["bandwidth_m"] if bandwidth_m is None else bandwidth_m,
                                d["obs_floor_m"] if obs_sigma_m is None else obs_sigma_m)
         self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
@@ -125,7 +128,7 @@ class PredictionFilter:
         self.torch_generator = torch.Generator().manual_seed(seed)
         self.mpc = self.model.mpc
         self._previous = None  # the last prediction's (rational, learned) predictive densities
-        self._last_u = None  # the last optimum's controls, to warm-start the next SCP
+        self._last_u = None  # the last optima's controls by route, to warm-start the next SCPs
         self.timings = {}  # seconds per stage of the last step, for benchmarks/bench_filter.py
         self.last = None  # the last StepResult
         self.pair, self.buffer = None, None  # set by track(); update(z) feeds the buffer
@@ -205,12 +208,6 @@ class PredictionFilter:
         the new observation's history), so this only reads it."""
         return None if self.last is None else self.last.pred_xy
 
-    def _warm_start(self):
-        """The previous optimum shifted by one step, its last control repeated (the MPC drops
-        it for zero controls when it is infeasible from the new state)."""
-        u = self._last_u
-        return None if u is None else np.concatenate([u[1:], u[-1:]], 0)
-
     def step(self, scenes, w, ego_plan=None, obs_cov=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
 
@@ -239,7 +236,7 @@ class PredictionFilter:
         lap("ratio_update")
         lrn = m.learned(one, plan, self.torch_generator)
         lap("features_route_posterior_cvae")
-        rat = m.rational(one, lrn.plan, lrn.route, lrn.batch.route_probs[0, 0], self._warm_start())
+        rat = m.rational(one, lrn.plan, lrn.route, lrn.batch.route_probs[0, 0], self._last_u)
         lap("mpc_and_density")
         share = float(self.ratio.share)
         n_opt = max(int(round(share * self.n)), 1) if share > 0 else 0
@@ -250,9 +247,12 @@ class PredictionFilter:
         idx = self.resampler(logw, self.rng, self.n)
         lap("resample")
         s0 = lrn.batch.s0[0, 0]
-        s_r, d_r = rat.path.to_frenet(xy_r)
+        n_k = len(lrn.keep)
         cand_xy = np.concatenate([lrn.pred_xy[lrn.keep], xy_r], 0)
-        cand_sd = np.concatenate([np.stack([lrn.s, lrn.d], -1), np.stack([s_r, d_r], -1)], 0)
+        cand_sd = np.concatenate([np.stack([lrn.s, lrn.d], -1), np.zeros((len(xy_r),) + lrn.s.shape[1:] + (2,))], 0)
+        r_used = np.unique(idx[idx >= n_k])  # only the resampled rational draws need the frame
+        if len(r_used):
+            cand_sd[r_used] = np.stack(rat.path.to_frenet(cand_xy[r_used]), -1)
         cand_sd[..., 0] -= s0
         now = one.arrays["pred_xy"][0, H - 1]
         full = np.concatenate([np.broadcast_to(now, (len(cand_xy), 1, 2)), cand_xy], 1)
@@ -262,15 +262,15 @@ class PredictionFilter:
         L, W = one.arrays["pred_dims"][0]
         Le, We = one.arrays["ego_dims"][0]
         hits = overlaps(cand_xy, hp, L, W, lrn.plan[None], he[None], Le, We)
-        n_k = len(lrn.keep)
         self._previous = m.densities(lrn, logw[:n_k], rat)
         opt = rat.opt
-        self._last_u = opt.u if opt is not None and not opt.fallback else None
+        self._last_u = rat.warm
         lap("collision_and_outputs")
         self.last = StepResult(
             cand_xy[idx], cand_sd[idx], normalized(logw), ess(logw), lrn.n_s, n_k, n_opt, lrn.widened,
             float(hits[idx].mean()), float(hits[:n_k].mean()),
             float(self.ratio.log_evidence) if updated else float("nan"), lrn.batch.route_probs[0, 0], self.ratio.mean,
             self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt is not None and opt.fallback),
-            float(getattr(self.ratio, "p_rational_now", self.ratio.mean)), log_l, float(np.mean(idx >= n_k)))
+            float(getattr(self.ratio, "p_rational_now", self.ratio.mean)), log_l, float(np.mean(idx >= n_k)),
+            self.ratio.marginal.copy() if hasattr(self.ratio, "marginal") else np.array([self.ratio.mean]))
         return self.last

@@ -47,6 +47,12 @@ from particlepred.planning.mpc import MPC
 from particlepred.smc.densities import LearnedDensity, NullDensity
 
 WEIGHTINGS = ("mixture", "paper", "tempered", "copies")
+
+
+def _shifted(u):
+    """A previous optimum shifted by one step, its last control repeated (the MPC drops it for
+    zero controls when it is infeasible from the new state)."""
+    return None if u is None else np.concatenate([u[1:], u[-1:]], 0)
 RATIONALS = ("irl", "null")
 
 
@@ -73,6 +79,8 @@ class Rational:
     problem: object  # PlanProblem on the frame route
     density: object  # RationalMixture, or NullDensity for the null hypothesis
     path: object  # the frame route's ReferencePath
+    safety_at_optima: np.ndarray = None  # C_safe of each route's optimum (the null: of its mean)
+    warm: dict = None  # route -> the optimum's controls, to warm-start the next step
 
 
 class PairModel:
@@ -160,8 +168,9 @@ class PairModel:
                        bool(n_s < self.min_survivors))
 
     def rational(self, one, plan, route, route_probs, warm=None):
-        """The rational hypothesis: the MPC optimum on each candidate route (``warm`` starts
-        the frame route's), its Laplace density, mixed by the route posterior."""
+        """The rational hypothesis: the MPC optimum on each candidate route (``warm``, route ->
+        controls, warm-starts them), its Laplace density, mixed by the route posterior."""
+        warm = warm or {}
         routes, w = candidate_routes(route_probs)
         if route not in routes:  # the frame's route always takes part (the CVAE's own frame)
             routes, w = np.append(routes, route), np.append(w, 0.0)
@@ -172,18 +181,23 @@ class PairModel:
 
             a, H = one.arrays, one.n_hist
             mean = kf_ca(a["pred_xy"][:1, :H], a["pred_v"][:1, 0], self.n_future, self.predictor.kf[0])[0]
-            return Rational(None, probs[list(routes).index(route)], NullDensity(mean, self.null_sigma_m),
-                            self.routeset.paths[route])
-        dens, opt, p = [], None, None
+            p = probs[list(routes).index(route)]
+            s, d = self.routeset.paths[route].to_frenet(mean[None])
+            return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
+                            self.mpc.state_costs(s, d, p, terms="safety"), {})
+        dens, opt, p, safety, used = [], None, None, [], {}
         for r, prob in zip(routes, probs):
-            res = self.mpc.optimum(prob, warm if r == route else None)
+            res = self.mpc.optimum(prob, _shifted(warm.get(int(r))))
+            if not res.fallback:
+                used[int(r)] = res.u
             if r == route:
                 opt, p = res, prob
             dens.append(RationalDensity.at_optimum(self.mpc, prob, res))
+            safety.append(self.mpc.state_costs(res.s[None], res.d[None], prob, terms="safety")[0])
         keep = w > 0
         mix = RationalMixture(w[keep] / w[keep].sum(), [d for d, k in zip(dens, keep) if k],
                               [self.routeset.paths[r] for r, k in zip(routes, keep) if k])
-        return Rational(opt, p, mix, self.routeset.paths[route])
+        return Rational(opt, p, mix, self.routeset.paths[route], np.array(safety), used)
 
     def draw_rational(self, rat, n, rng):
         """n rational particles: xy (n, F, 2) and, for the IRL mixture, the route index of each."""
@@ -220,7 +234,9 @@ class PairModel:
         else:
             c_l = self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety")
             if n_r:
-                c_all = np.concatenate([c_l, self._rational_costs(rat, xy_r, which, "safety")])
+                # the reference: the least safety cost among the learned samples and the rational
+                # optima (the rational draws scatter around those)
+                c_all = np.concatenate([c_l, rat.safety_at_optima])
                 ok = np.isfinite(c_all)
                 ref = c_all[ok].min() if ok.any() else 0.0
                 c = np.concatenate([np.maximum(c_l - ref, 0.0), np.zeros(n_r)])

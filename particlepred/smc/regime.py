@@ -178,7 +178,7 @@ def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, **kw):
     -------
     (rho0, switch_rate, table) : the best pair and {(rho0, rate): total log evidence}.
     """
-    rho0_grid = np.linspace(0.05, 0.95, 19) if rho0_grid is None else rho0_grid
+    rho0_grid = np.array([0.01, 0.02, *np.linspace(0.05, 0.95, 19), 0.98]) if rho0_grid is None else rho0_grid
     rate_grid = np.array([0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0]) if rate_grid is None else rate_grid
     table = {}
     for r0 in rho0_grid:
@@ -196,7 +196,7 @@ def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, **kw):
     return best[0], best[1], table
 
 
-DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "bandwidth_m": 0.02, "obs_floor_m": 0.005}
+DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "bandwidth_m": 0.02, "obs_floor_m": 0.001}
 
 
 def settings_path(n_future):
