@@ -181,10 +181,34 @@ def test_stream_json_contract(tmp_path):
     steps = json.loads(js.read_text())["steps"]
     assert len(steps) > 3
     for s in steps:
-        assert {"t", "rho_mean", "rho_ci90", "r", "n_s", "n_opt", "ess", "collision_rate"} <= set(s)
+        assert {"t", "rho_mean", "rho_ci90", "p_rational_now", "r", "n_s", "n_opt", "ess", "collision_rate"} <= set(s)
         lo, hi = s["rho_ci90"]
         assert 0 <= lo <= s["rho_mean"] <= hi <= 1 and s["r"] >= 0 and s["ess"] > 0
+        assert 0 <= s["p_rational_now"] <= 1 and "follows" not in s
     assert [s["t"] for s in steps] == sorted(s["t"] for s in steps)
+
+
+def test_stream_closed_loop_tells_the_hypotheses_apart(tmp_path):
+    """--pred-follows: the observations are drawn from one hypothesis of the filter's own last
+    prediction; the current mode's probability must end on that hypothesis' side, and each
+    step names what generated the observation it assimilated."""
+    from particlepred.resources import models_dir
+
+    base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+            "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--n-particles", "200"]
+    last = {}
+    for follows in ("rational", "learned", "switch"):
+        js = tmp_path / f"{follows}.json"
+        assert main(base + ["--pred-follows", follows, "--switch-every", "5", "--json", str(js)]) == 0
+        out = json.loads(js.read_text())
+        steps = out["steps"]
+        assert out["pred_follows"] == follows and steps[0]["follows"] is None
+        if follows == "switch":
+            assert [s["follows"] for s in steps[1:11]] == ["rational"] * 5 + ["learned"] * 5
+        else:
+            assert all(s["follows"] == follows for s in steps[1:])
+        last[follows] = steps[-1]["p_rational_now"]
+    assert last["rational"] > 0.9 and last["learned"] < 0.1
 
 
 def test_evaluate_under_tracker_noise_and_its_refusals(tmp_path):

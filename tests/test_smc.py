@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio, RatioPosterior
 from particlepred.smc.resampling import ess, from_filterpy, multinomial, normalized, residual, systematic
 
@@ -361,3 +362,19 @@ def test_fit_regime_recovers_the_switching_rate_and_the_propensity():
                                   rate_grid=np.array([0.2, 1.0, 5.0]), concentration=20.0)
     assert lam == 1.0 and rho0 == 0.3
     assert table[(0.3, 1.0)] > table[(0.7, 1.0)] and table[(0.3, 1.0)] > table[(0.3, 5.0)]
+
+
+@pytest.mark.parametrize("r", [0.25, 1.0, 4.0])
+def test_the_rational_share_is_the_mode_probability_where_safety_is_negligible(stream, ft_routes, r):
+    """Where the safety terms' spread over the candidates is below 0.1 nat, the resampled set's
+    rational share equals pi = r / (1 + r) within 0.05 (a recorded window, the ego far away)."""
+    scenes, ws, pred, cm = stream
+    w = ws[0]
+    f = PredictionFilter(pred, cm, ft_routes, n_particles=1000, ratio=FixedRatio(r), seed=3)
+    res = f.step(scenes, w, ego_plan=scenes.ego_xy[w, 6:])
+    m = f.model
+    lrn = m.learned(scenes.take(np.array([w])), scenes.ego_xy[w, 6:], f.torch_generator)
+    rat = m.rational(scenes.take(np.array([w])), lrn.plan, lrn.route, lrn.batch.route_probs[0, 0])
+    c = np.concatenate([m.mpc.state_costs(lrn.s, lrn.d, rat.problem, terms="safety"), rat.safety_at_optima])
+    assert c.max() - c.min() < 0.1  # the premise: the interaction is negligible here
+    assert res.rational_share == pytest.approx(r / (1 + r), abs=0.05)

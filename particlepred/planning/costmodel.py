@@ -115,7 +115,7 @@ class CostModel:
             if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in nums):
                 raise ValueError("theta, scales, kf and dt must be finite numbers")
             n_steps = obj["n_steps"]
-            if not (isinstance(n_steps, int) and 1 <= n_steps <= 100):
+            if not (isinstance(n_steps, int) and not isinstance(n_steps, bool) and 1 <= n_steps <= 100):
                 raise ValueError(f"n_steps must be an integer in [1, 100], got {n_steps!r}")
             if min(theta) < 0 or max(theta) > 1e6 or min(scales) <= 0 or kf["q"] <= 0 or kf["r"] <= 0 or obj["dt"] <= 0:
                 raise ValueError("theta must be in [0, 1e6], scales, kf q and r and dt > 0")

@@ -14,7 +14,8 @@ N(B u* + nominal, B H⁻¹ Bᵀ).
 **Bounds.** Draws are clipped to the MPC's bounds (box bounds on the controls, then v >= 0 by
 holding the vehicle where its speed would turn negative), and :meth:`RationalDensity.sample`
 reports the share of draws that were clipped. The density is the unclipped Gaussian: exact where
-that share is small, which the fitted costs give (``models/irl-ft*/README.md`` quotes it).
+that share is small (``evaluate --irl`` reports it as ``rational_density.clipped_share``;
+``models/irl-ft*/README.md`` quotes it: 14 % at 1 s, 31 % at 3 s on the test recordings).
 
 **Scoring an observation.** :meth:`RationalDensity.logpdf_xy` scores a Cartesian point at a
 step: it is moved to the path frame, and the density carries the Jacobian of that map,

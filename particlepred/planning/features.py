@@ -100,7 +100,7 @@ class PlanProblem:
     dt: float = 0.2
     pred_offsets: np.ndarray = field(default_factory=lambda: np.zeros(1))
     ego_circles: np.ndarray | None = None
-    cache: dict = field(default_factory=dict, repr=False, compare=False)
+    cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.ego_circles is None:

@@ -16,7 +16,8 @@ own value where the nominal exceeds it (the KF's extrapolation of a real driver 
 definition); v >= 0 is kept as it is, so a braking nominal that would reverse stops instead.
 
 If the problem cannot be solved (infeasible, solver error), :meth:`MPC.optimum` returns the
-nominal, flagged. It never raises mid-stream.
+nominal (stopped where it would reverse), flagged. It never raises mid-stream. Its ``status`` is
+``"optimal"`` when the SCP converged and ``"max_iter"`` when it ran out of iterations.
 """
 
 from __future__ import annotations
@@ -124,7 +125,8 @@ class _CvxpySubproblem:
         for par, ck, sw in zip(self.c, c, self.sqrt_w):
             par.value = sw * ck
         self.q.value, self.lo.value, self.hi.value, self.vlo.value = q_extra, lo, hi, vlo
-        self.problem.solve(solver=self.solver_name, warm_start=True)
+        tol = {"eps_abs": 1e-7, "eps_rel": 1e-7} if self.solver_name == "OSQP" else {}
+        self.problem.solve(solver=self.solver_name, warm_start=True, **tol)
         if self.problem.status not in ("optimal", "optimal_inaccurate") or self.x.value is None:
             return None, self.problem.status
         return np.asarray(self.x.value, dtype=np.float64), "optimal"
@@ -172,7 +174,7 @@ class MPC:
         """C of N futures given as absolute arc lengths and offsets (N, F) on ``p``'s path -> (N,)."""
         return self.cost.state_costs(s, d, p, terms)
 
-    def feasible(self, u, p, tol=1e-9):
+    def feasible(self, u, p, tol=1e-6):
         """Whether controls (F, 2) satisfy the bounds from ``p``'s nominal."""
         u = np.asarray(u, dtype=np.float64)
         if u.shape != (self.F, 2) or not np.isfinite(u).all():
@@ -213,30 +215,53 @@ class MPC:
             x = np.zeros(2 * self.F) if u0 is None or not self.feasible(u0, p) else to_block(u0)
             best = x
             best_c, best_g = self._cost_grad(best, p)
-            delta, status, it = 1.0, "optimal", 0
+            best_ok = self.feasible(from_block(best), p)
+            delta, status, it, converged = 1.0, "max_iter", 0, False
             for it in range(1, self.max_iter + 1):
                 cand, st = self._subsolve(best, best_g, p, delta)
+                if cand is None and not best_ok and delta < 10.0:
+                    delta = 10.0  # an infeasible start (a nominal that would reverse): reach further
+                    cand, st = self._subsolve(best, best_g, p, delta)
                 if cand is None:
-                    if it == 1:
+                    if not best_ok:
                         raise RuntimeError(f"solver status {st}")
                     status = st
                     break
-                if np.max(np.abs(cand - best)) < 1e-6:
-                    break  # converged: the subproblem's optimum is the current iterate
+                step = np.max(np.abs(cand - best))
+                if step < 1e-6:
+                    converged = True  # the subproblem's optimum is the current iterate
+                    break
                 c, g = self._cost_grad(cand, p)
-                if c < best_c - 1e-12 or not self.feasible(from_block(best), p):
+                if c < best_c - 1e-12 or not best_ok:
                     gain = best_c - c
-                    best, best_c, best_g = cand, c, g
-                    if 0 <= gain < self.tol * max(1.0, abs(c)):
+                    best, best_c, best_g, best_ok = cand, c, g, True
+                    # small gain with room left in the trust region: converged; a step cut short
+                    # by the region says nothing about convergence
+                    if 0 <= gain < self.tol * max(1.0, abs(c)) and step < 0.99 * delta:
+                        converged = True
                         break
                     delta = min(2.0 * delta, 10.0)  # the model was good: trust it further
                 else:
                     delta *= 0.5
                     if delta < 1e-4:
+                        converged = True
                         break
+            if converged:
+                status = "optimal"
             return self._result(best, p, False, status, it, t0)
         except Exception as exc:  # solver failure, bad input: the documented fallback
-            return self._result(np.zeros(2 * self.F), p, True, f"fallback: {type(exc).__name__}: {exc}", 0, t0)
+            return self._result(self.fallback(p), p, True, f"fallback: {type(exc).__name__}: {exc}", 0, t0)
+
+    def fallback(self, p):
+        """The nominal, but stopping where its speed would turn negative: x (2F,)."""
+        F, dt = self.F, self.dt
+        x = np.zeros(2 * F)
+        v = p.v_nom
+        if np.isfinite(v).all() and (v < 0).any():
+            # the speed deviation that holds v at max(v_nom, 0): δa = Δ(max(v, 0) − v) / dt
+            dv = np.maximum(v, 0.0) - v
+            x[:F] = np.diff(dv, prepend=0.0) / dt
+        return x
 
     def _cost_grad(self, x, p):
         """(C(x), ∂ safety terms / ∂x): the quadratic part's gradient is the QP's own."""

@@ -76,7 +76,10 @@ class RegimePosterior:
         self.rho0, self.switch_rate, self.dt = float(rho0), float(switch_rate), float(dt)
         self.concentration, self.forgetting, self.r_max, self.min_share = concentration, forgetting, r_max, min_share
         self.rho = (np.arange(n_grid) + 0.5) / n_grid
-        prior = beta_dist.pdf(self.rho, rho0 * concentration, (1 - rho0) * concentration)
+        # each cell's prior mass from the Beta's CDF: its density is infinite at 0 or 1 when
+        # a or b < 1, which a density read at the cell centres would miss
+        edges = np.linspace(0.0, 1.0, n_grid + 1)
+        prior = np.diff(beta_dist.cdf(edges, rho0 * concentration, (1 - rho0) * concentration))
         self.prior_rho = prior / prior.sum()
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
         self.reset()
