@@ -126,12 +126,16 @@ def test_evaluate_with_the_filter_streams_pairs_and_scores_both_parts(tmp_path):
     r = json.loads(js.read_text())
     n = r["filter_streams"]["n_windows"]
     assert r["filter_streams"]["n_pairs"] == 4 and 4 <= n <= 249
-    for name in ("filter", "filter_learned_only"):
+    for name in ("filter", "filter_learned_only", "filter_null_rational"):
         m = r["methods"][name]
         assert len(m["rmse"]["pred"]) == 5 and 0 <= m["collision_rate"] <= 1
         assert m["min_ade"]["pred"] <= m["expected_ade"] + 1e-12  # the best of 6 beats the average
+        assert np.isfinite(m["log_evidence_per_step"]) and m["energy_score"] > 0
+        assert len(m["coverage90"]) == 5 and all(0 <= c <= 1 for c in m["coverage90"])
+        assert m["interacting"]["n_windows"] <= m["n_windows"] == n
     assert r["methods"]["filter_learned_only"]["rho_mean"] == 0.0 and 0 < r["methods"]["filter"]["rho_mean"] < 1
-    assert np.isfinite(r["filter_streams"]["log_evidence_per_step"])
+    gain = r["filter_streams"]["evidence_gain"]["filter_learned_only"]
+    assert gain["ci95"][0] <= gain["mean"] <= gain["ci95"][1]
     assert main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model",
                  str(models_dir() / "cvae-ft-1s"), "--filter"]) == 2  # needs --irl
 
@@ -207,8 +211,9 @@ def test_stream_closed_loop_tells_the_hypotheses_apart(tmp_path):
             assert [s["follows"] for s in steps[1:11]] == ["rational"] * 5 + ["learned"] * 5
         else:
             assert all(s["follows"] == follows for s in steps[1:])
-        last[follows] = steps[-1]["p_rational_now"]
-    assert last["rational"] > 0.9 and last["learned"] < 0.1
+        last[follows] = np.mean([s["p_rational_now"] for s in steps[5:]])
+    # the switching rate bounds how sure the mode gets; the fitted propensity is small (rho0 = 0.01)
+    assert last["rational"] > 0.6 and last["learned"] < 0.05
 
 
 def test_evaluate_under_tracker_noise_and_its_refusals(tmp_path):

@@ -183,38 +183,35 @@ def test_odd_observations_are_flagged_and_the_stream_carries_on():
     assert buf.add(Observation(1.0, 1, 1.0, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None and len(buf.tracks[1]) == 1
 
 
-@pytest.mark.parametrize("follow", ["optimum", "sample"])
+@pytest.mark.parametrize("follow", ["rational", "learned"])
 def test_filter_rho_follows_what_the_observed_pred_does(stream, ft_routes, follow):
-    """Through the whole filter: at each step the 'observed' pred position is set to where the
-    previous step's MPC optimum (or its farthest learned sample from it) put it; ρ's mean must
-    rise (fall) from its prior 0.5 and stay normalised."""
+    """Through the whole filter: each next 'observed' pred position is drawn from one component
+    of the filter's own last prediction; the current mode's probability must move from its
+    prior 0.5 to that side, the propensity follow more slowly, and the grid stay normalised."""
+    from particlepred.experiments.streams import draw_next
+    from particlepred.smc.regime import RegimePosterior
+
     scenes, ws, _, _ = stream
     H = scenes.n_hist
-    f = _filter(stream, ft_routes, seed=5)
+    f = _filter(stream, ft_routes, seed=5, ratio=RegimePosterior(rho0=0.5, switch_rate=0.5))
     w = ws[0]
     one = scenes.take(np.array([w]))
-    means = []
-    for k in range(4):
+    rng = np.random.default_rng(1)
+    for _ in range(6):
         r = f.step(one, 0, ego_plan=scenes.ego_xy[w, H:])
-        means.append(r.rho_mean)
-        rat, lrn = f._previous
-        s1, d1 = rat.densities[0].mean_sd[0]
-        opt1 = rat.paths[0].to_cartesian(np.array([s1]), np.array([d1]))[0][0]
-        surv1 = lrn.xy[:, 0]
-        far = surv1[np.argmax(np.hypot(*(surv1 - opt1).T))]
         nxt = scenes.take(np.array([w]))
-        # shift the history by one step and put the chosen point at t0
+        # shift the history by one step and put the drawn point at t0
         for key in ("pred_xy", "ego_xy"):
             nxt.arrays[key][0, : H - 1] = one.arrays[key][0, 1:H]
-        nxt.arrays["pred_xy"][0, H - 1] = opt1 if follow == "optimum" else far
+        nxt.arrays["pred_xy"][0, H - 1] = draw_next(f, follow, rng)
         nxt.arrays["ego_xy"][0, H - 1] = scenes.ego_xy[w, H]
         one = nxt
-    assert np.isclose(f.ratio.p.sum(), 1.0)
-    means.append(f.ratio.p_rational_now)
-    if follow == "optimum":
-        assert means[-1] > means[1] and means[-1] > 0.5
+    r = f.step(one, 0, ego_plan=scenes.ego_xy[w, H:])
+    assert np.isclose(f.ratio.p.sum(), 1.0) and r.ratio_updated
+    if follow == "rational":
+        assert r.p_rational_now > 0.8 and 0.5 < r.rho_mean < r.p_rational_now
     else:
-        assert means[-1] < means[1] and means[-1] < 0.5
+        assert r.p_rational_now < 0.2 and r.p_rational_now < r.rho_mean < 0.5
 
 
 def _obs(scenes, w, role, k, t, **change):
