@@ -33,10 +33,13 @@ def _pair_terms(gap, gap_scale):
     """(φ, ∂φ/∂γ, ∂²φ/∂γ²) of the interaction and of the collision feature for one gap γ."""
     f = math.exp(-gap / gap_scale)
     z = -gap / EPS
+    if z < -40.0:  # 2 m apart: b < 1e-19 m, its square and derivatives vanish in float64 sums
+        return f, -f / gap_scale, f / (gap_scale * gap_scale), 0.0, 0.0, 0.0
     if z > 30.0:
         b, sg = -gap, 1.0
     else:
-        b, sg = EPS * math.log1p(math.exp(z)), 1.0 / (1.0 + math.exp(-z))
+        e = math.exp(z)
+        b, sg = EPS * math.log1p(e), e / (1.0 + e)
     # b' = -σ, b'' = σ(1 - σ)/ε
     return f, -f / gap_scale, f / (gap_scale * gap_scale), b * b, -2.0 * b * sg, 2.0 * sg * sg + 2.0 * b * sg * (1.0 - sg) / EPS
 
@@ -96,12 +99,29 @@ def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
 
 
 @njit(cache=True)
-def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
+def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff=-1.0):
     """Σ_t of the interaction and the collision feature for N futures given as absolute arc
-    lengths and offsets (N, F) -> (N, 2)."""
+    lengths and offsets (N, F) -> (N, 2).
+
+    ``cutoff`` > 0 skips a step whose footprints are surely more than ``cutoff`` metres apart
+    (each skipped pair would add less than exp(−cutoff / g)): the filter's weights use 20 m,
+    an error below 1e-7 nats; the default computes every pair.
+    """
     N, F = s.shape
     M = S.shape[0]
+    J = ego.shape[1]
     out = np.zeros((N, 2))
+    reach_p = 0.0
+    for c in offsets:
+        reach_p = max(reach_p, abs(c))
+    ec = np.zeros((F, 2))
+    reach_e = np.zeros(F)
+    for t in range(F):
+        for j in range(J):
+            ec[t, 0] += ego[t, j, 0] / J
+            ec[t, 1] += ego[t, j, 1] / J
+        for j in range(J):
+            reach_e[t] = max(reach_e[t], math.hypot(ego[t, j, 0] - ec[t, 0], ego[t, j, 1] - ec[t, 1]))
     for n in range(N):
         for t in range(F):
             i = np.searchsorted(S, s[n, t]) - 1
@@ -111,9 +131,11 @@ def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
             tx, ty = math.cos(ang), math.sin(ang)
             bx = P[i, 0] + q * (P[i + 1, 0] - P[i, 0]) - d[n, t] * ty
             by = P[i, 1] + q * (P[i + 1, 1] - P[i, 1]) + d[n, t] * tx
+            if cutoff > 0 and math.hypot(bx - ec[t, 0], by - ec[t, 1]) - reach_p - reach_e[t] - r_sum > cutoff:
+                continue
             for c in offsets:
                 px, py = bx + c * tx, by + c * ty
-                for j in range(ego.shape[1]):
+                for j in range(J):
                     dx, dy = px - ego[t, j, 0], py - ego[t, j, 1]
                     terms = _pair_terms(math.sqrt(dx * dx + dy * dy + 1e-9) - r_sum, gap_scale)
                     out[n, 0] += terms[0]

@@ -102,11 +102,12 @@ class Cost:
         nl = self.nonlinear(x, p)[0]
         return np.array([nl[NONLINEAR.index(k)] if k in NONLINEAR else next(q) for k in self.names])
 
-    def state_costs(self, s, d, p, terms="all"):
+    def state_costs(self, s, d, p, terms="all", cutoff=None):
         """C of N futures given as absolute arc lengths and offsets (N, F) on ``p``'s path -> (N,).
 
         ``terms``: ``"all"``, ``"safety"`` (the weighted interaction and collision terms) or
-        ``"habit"`` (the quadratic part).
+        ``"habit"`` (the quadratic part). ``cutoff`` (m) skips steps whose footprints are surely
+        farther apart (see :func:`~particlepred.planning._kernels.interaction_values`).
         """
         from particlepred.planning import _kernels
 
@@ -119,6 +120,6 @@ class Cost:
             r = np.einsum("kti,ni->nkt", M, x) + offsets(self.names, p)
             out += (r**2).sum(-1) @ self.w_quad
         if terms in ("all", "safety") and self.w_nl.any():
-            out += _kernels.interaction_values(s, d, *_path_args(p)) @ self.w_nl
+            out += _kernels.interaction_values(s, d, *_path_args(p), -1.0 if cutoff is None else float(cutoff)) @ self.w_nl
         return out
 

@@ -170,9 +170,9 @@ class MPC:
         """C(u) under the fitted cost (the SCP's merit function)."""
         return self.cost(u, p)
 
-    def state_costs(self, s, d, p, terms="all"):
+    def state_costs(self, s, d, p, terms="all", cutoff=None):
         """C of N futures given as absolute arc lengths and offsets (N, F) on ``p``'s path -> (N,)."""
-        return self.cost.state_costs(s, d, p, terms)
+        return self.cost.state_costs(s, d, p, terms, cutoff)
 
     def feasible(self, u, p, tol=1e-6):
         """Whether controls (F, 2) satisfy the bounds from ``p``'s nominal."""
@@ -183,11 +183,12 @@ class MPC:
         lo, hi, vlo = bounds(p)
         return bool((x >= lo - tol).all() and (x <= hi + tol).all() and (self.dt * np.cumsum(u[:, 0]) >= vlo - tol).all())
 
-    def _result(self, x, p, fallback, status, it, t0):
+    def _result(self, x, p, fallback, status, it, t0, cost=None):
         u = from_block(x)
         v, s, d = rollout(u, p)
         xy = _xy(p, s, d)
-        return MPCResult(u, s, d, v, xy, self.cost(u, p), fallback, status, it, time.perf_counter() - t0)
+        c = self.cost(u, p) if cost is None else cost
+        return MPCResult(u, s, d, v, xy, c, fallback, status, it, time.perf_counter() - t0)
 
     def _subsolve(self, x_k, g_int, p, delta):
         lo, hi, vlo = bounds(p)
@@ -248,7 +249,7 @@ class MPC:
                         break
             if converged:
                 status = "optimal"
-            return self._result(best, p, False, status, it, t0)
+            return self._result(best, p, False, status, it, t0, best_c)
         except Exception as exc:  # solver failure, bad input: the documented fallback
             return self._result(self.fallback(p), p, True, f"fallback: {type(exc).__name__}: {exc}", 0, t0)
 

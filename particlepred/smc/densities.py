@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
 
 def _gauss_logpdf(r, S):
@@ -50,9 +49,12 @@ class LearnedDensity:
         """Log density at step ``t`` (0-based) of points (P, 2) -> (P,)."""
         S = self.bandwidth_m**2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
         r = np.asarray(pts, dtype=np.float64)[:, None, :] - self.xy[None, :, t]
-        with np.errstate(divide="ignore"):
-            lw = np.log(self.weights)
-        return logsumexp(_gauss_logpdf(r, S) + lw, axis=1)
+        Si = np.linalg.inv(S)
+        m = np.einsum("pki,ij,pkj->pk", r, Si, r)
+        # log Σ_k w_k exp(-m/2) / (2π sqrt|S|), shifted by the nearest sample for stability
+        lo = np.where(self.weights > 0, m, np.inf).min(axis=1, keepdims=True)
+        return (np.log(np.exp(-0.5 * (m - lo)) @ self.weights) - 0.5 * lo[:, 0] - np.log(2 * np.pi)
+                - 0.5 * np.log(np.linalg.det(S)))
 
 
 @dataclass

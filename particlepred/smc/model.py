@@ -47,6 +47,7 @@ from particlepred.planning.mpc import MPC
 from particlepred.smc.densities import LearnedDensity, NullDensity
 
 WEIGHTINGS = ("mixture", "paper", "tempered", "copies")
+SAFETY_CUTOFF_M = 20.0  # footprints farther apart add < exp(-20) per circle pair to the safety cost
 
 
 def _shifted(u):
@@ -186,17 +187,20 @@ class PairModel:
             return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
                             self.mpc.state_costs(s, d, p, terms="safety"), {})
         dens, opt, p, safety, used = [], None, None, [], {}
-        for r, prob in zip(routes, probs):
+        for r, prob, wr in zip(routes, probs, w):
+            if r == route:
+                p = prob
+            if wr <= 0:  # the frame's route outside the candidates: its problem, not its optimum
+                continue
             res = self.mpc.optimum(prob, _shifted(warm.get(int(r))))
             if not res.fallback:
                 used[int(r)] = res.u
             if r == route:
-                opt, p = res, prob
+                opt = res
             dens.append(RationalDensity.at_optimum(self.mpc, prob, res))
             safety.append(self.mpc.state_costs(res.s[None], res.d[None], prob, terms="safety")[0])
         keep = w > 0
-        mix = RationalMixture(w[keep] / w[keep].sum(), [d for d, k in zip(dens, keep) if k],
-                              [self.routeset.paths[r] for r, k in zip(routes, keep) if k])
+        mix = RationalMixture(w[keep] / w[keep].sum(), dens, [self.routeset.paths[r] for r, k in zip(routes, keep) if k])
         return Rational(opt, p, mix, self.routeset.paths[route], np.array(safety), used)
 
     def draw_rational(self, rat, n, rng):
@@ -232,7 +236,7 @@ class PairModel:
         elif self.weighting == "tempered":
             c = np.concatenate([share * self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety"), np.zeros(n_r)])
         else:
-            c_l = self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety")
+            c_l = self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety", cutoff=SAFETY_CUTOFF_M)
             if n_r:
                 # the reference: the least safety cost among the learned samples and the rational
                 # optima (the rational draws scatter around those)
