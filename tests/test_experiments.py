@@ -112,9 +112,31 @@ def test_ratio_sweep_and_corner_cases_json_contracts(tmp_path):
         assert isinstance(c["feasible"], bool) and 0 <= c["collision_rate_filter"] <= 1
 
 
-def test_experiment_commands_refuse_a_3s_model(tmp_path, capsys):
+def test_experiment_commands_refuse_a_cost_of_another_horizon(tmp_path, capsys):
     rc = main(["corner-cases", "--files", "034", "--model", str(models_dir() / "cvae-ft-3s")])
-    assert rc == 2 and "1 s horizon" in capsys.readouterr().err
+    assert rc == 2 and "cost plans 1 s" in capsys.readouterr().err
+
+
+def test_sweep_names_the_scene_where_the_cvae_collides_most(setup):
+    scenes, rs, pred, cost = setup
+    out = ratio_sweep(scenes, rs, pred, cost, r_grid=(0.0, 1.0), n_particles=200, seed=3, max_windows=2)
+    h = out["hardest_scene"]
+    assert h["ego_speed"] in SPEEDS and len(h["collision_rate"]) == 2
+    assert h["collision_rate"][0] == pytest.approx(h["collision_rate_learned"], abs=0.05)
+
+
+def test_real_cases_keep_the_windows_that_come_close(setup):
+    from particlepred.experiments.run import real_cases
+
+    scenes, rs, pred, cost = setup
+    sub = scenes.take(np.arange(40))
+    out = real_cases(sub, rs, pred, cost, r_values=(0.0, 1.0), gap_m=6.0, n_particles=100)
+    assert 0 < out["n_cases"] == len(out["cases"]) and out["n_cases_cvae_collides"] <= out["n_cases"]
+    for c in out["cases"]:
+        assert c["recorded_gap_m"] < 6.0 and set(c["collision_rate_filter_by_r"]) == {"0", "1"}
+        assert c["collision_rate_filter_by_r"]["0"] == pytest.approx(c["collision_rate_cvae"], abs=0.05)
+    wider = real_cases(sub, rs, pred, cost, r_values=(0.0,), gap_m=12.0, n_particles=50)
+    assert wider["n_cases"] >= out["n_cases"]
 
 
 def test_recorded_ego_sweep_scores_the_set_against_the_recorded_future(setup):

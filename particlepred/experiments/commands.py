@@ -17,13 +17,14 @@ def _inputs(args):
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
 
-    pred = CVAEPredictor.load(args.model)
-    if pred.n_future != 5:
-        raise ParticlepredError(f"{args.model}: the filter runs on the 1 s horizon its IRL cost was fitted for")
+    pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
+    if cost.n_steps != pred.n_future:
+        raise ParticlepredError(f"{args.irl}: the cost plans {cost.n_steps * cost.dt:g} s, {args.model} predicts "
+                                f"{pred.n_future * 0.2:g} s; pass the cost of the model's horizon")
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir or str(data_dir()), args.scenario)
     scenes = _scenes_for(select_files(track_dir, args.files), rs, pred.n_future)
-    return rs, scenes, pred, CostModel.load(args.irl)
+    return rs, scenes, pred, cost
 
 
 def cmd_ratio_sweep(args):
@@ -45,6 +46,11 @@ def cmd_ratio_sweep(args):
         acc = (f"  ADE of the mean {out['ade_mean_prediction_m'][k]:.3f} m, expected ADE {out['expected_ade_m'][k]:.3f} m"
                if "expected_ade_m" in out else "")
         print(f"  r = {r:3.1f}  collision rate {c:.4f}{acc}")
+    h = out.get("hardest_scene")
+    if h:
+        print(f"  the scene where the CVAE collides most ({h['file']} ego {h['ego_id']} pred {h['pred_id']}, "
+              f"ego speed {h['ego_speed']}): learned {h['collision_rate_learned']:.3f}; filter "
+              + " ".join(f"{c:.3f}" for c in h["collision_rate"]))
     if args.json:
         write_json(out, args.json)
     if args.figure:
@@ -57,6 +63,17 @@ def cmd_corner_cases(args):
     from particlepred.viz import plot_corner_cases, save_figure
 
     rs, scenes, pred, cost = _inputs(args)
+    if args.cases == "real":
+        from particlepred.experiments.run import real_cases
+
+        out = real_cases(scenes, rs, pred, cost, n_particles=args.n_particles, seed=args.seed, weighting=args.weighting)
+        out.update(scenario=args.scenario, weighting=args.weighting, files=sorted(scenes.meta["files"]))
+        print(f"real corner cases ({out['rule']}): {out['n_cases']} windows, the CVAE collides in "
+              f"{out['n_cases_cvae_collides']}; filter above the CVAE there, by r: {out['n_cases_filter_above_cvae']}; "
+              f"mean rates there {out['mean_rate_on_failed_cases']}")
+        if args.json:
+            write_json(out, args.json)
+        return
     try:
         out = corner_cases(scenes, rs, pred, cost, rank=args.rank, n_particles=args.n_particles, seed=args.seed,
                            all_candidates=not args.one_scene, weighting=args.weighting)
@@ -114,8 +131,9 @@ def add_parsers(sub, data_args, int_at_least):
     ):
         p = sub.add_parser(name, help=help_)
         data_args(p, required=False)
-        p.add_argument("--model", default=os.fspath(models_dir() / "cvae-ft-1s"), help="1 s CVAE model folder")
-        p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"), help="IRL cost file")
+        p.add_argument("--model", default=os.fspath(models_dir() / "cvae-ft-1s"), help="CVAE model folder (1 s or 3 s)")
+        p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
+                       help="IRL cost file of the model's horizon")
         p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
         p.add_argument("--n-particles", type=int_at_least(10), default=1000)
         p.add_argument("--seed", type=int_at_least(0), default=0)
@@ -132,4 +150,7 @@ def add_parsers(sub, data_args, int_at_least):
         elif name == "corner-cases":
             p.add_argument("--rank", type=int_at_least(0), default=0, help="which candidate scene (0: hardest)")
             p.add_argument("--one-scene", action="store_true", help="skip the summary over every candidate scene")
+            p.add_argument("--cases", choices=["constant-speed", "real"], default="constant-speed",
+                           help="the paper's constructed cases (default) or real windows whose recorded futures come "
+                                "within 3 m, the recorded ego as plan")
         p.set_defaults(func=func)

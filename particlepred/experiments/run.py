@@ -17,9 +17,16 @@ from particlepred.smc.ratio import FixedRatio
 R_GRID = tuple(np.round(np.arange(0.0, 2.0001, 0.1), 10))
 
 
-def _step(predictor, cost_model, routeset, scenes, w, plan, r, n, seed, **kw):
-    f = PredictionFilter(predictor, cost_model, routeset, n_particles=n, ratio=FixedRatio(r), seed=seed, **kw)
-    return f.step(scenes, w, plan)
+def _steps(filt, scenes, w, plan, r_grid, seed):
+    """One step of the same filter at each fixed r, from the same seed (common random numbers):
+    r changes on the filter's ratio, the model is built once."""
+    out = []
+    for r in r_grid:
+        filt.reset()
+        filt.ratio = FixedRatio(r)
+        filt.reseed(seed)
+        out.append(filt.step(scenes, w, plan))
+    return out
 
 
 def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="constant-speed", speeds=SPEEDS,
@@ -44,7 +51,8 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
     dict
         ``r``, ``collision_rate`` (mean over scenes, per r), ``n_scenes``, and
         ``collision_rate_learned``: the kept CVAE samples' own rate (the pure-learning rate,
-        one number: it does not depend on r). With ``ego="recorded"`` also, per r, against
+        one number: it does not depend on r), and ``hardest_scene``: the curve of the scene where
+        the CVAE collides most (the paper's Fig. 6 is one such scene). With ``ego="recorded"`` also, per r, against
         the pred's recorded future: ``ade_mean_prediction_m`` (ADE of the resampled set's
         mean) and ``expected_ade_m`` (the set's mean ADE), the accuracy that rationality costs.
     """
@@ -57,13 +65,14 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
     else:
         windows = [c.window for c in corner_candidates(scenes, routeset, speeds, predictor.n_future * 0.2)[:max_windows]]
     rates, learned, where, ade, eade = [], [], [], [], []
+    filt = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=seed, **filter_kw)
     for w in windows:
         for v in speeds if ego == "constant-speed" else (None,):
             if v is None:
                 one, plan = scenes.take(np.array([w])), scenes.arrays["ego_xy"][w, scenes.n_hist:]
             else:
                 one, plan = constant_speed_ego(scenes, w, v, routeset)
-            steps = [_step(predictor, cost_model, routeset, one, 0, plan, r, n_particles, seed, **filter_kw) for r in r_grid]
+            steps = _steps(filt, one, 0, plan, r_grid, seed)
             rates.append([s.collision_rate for s in steps])
             learned.append(steps[0].collision_rate_learned)
             where.append((int(w), v))
@@ -76,7 +85,14 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
     if ade:
         extra = {"ade_mean_prediction_m": [float(x) for x in np.mean(ade, 0)],
                  "expected_ade_m": [float(x) for x in np.mean(eade, 0)]}
+    hardest = None
+    if len(where):
+        k = int(np.argmax(learned))
+        hardest = {"window": where[k][0], "ego_speed": where[k][1], "file": scenes.meta["files"][int(scenes.arrays["file"][where[k][0]])],
+                   "ego_id": int(scenes.arrays["ego_id"][where[k][0]]), "pred_id": int(scenes.arrays["pred_id"][where[k][0]]),
+                   "collision_rate_learned": float(learned[k]), "collision_rate": [float(x) for x in rates[k]]}
     return {**extra,
+        "hardest_scene": hardest,
         "r": [float(r) for r in r_grid],
         "collision_rate": [float(x) for x in rates.mean(0)] if len(where) else [],
         "n_scenes": len(where),
@@ -87,12 +103,12 @@ def ratio_sweep(scenes, routeset, predictor, cost_model, r_grid=R_GRID, ego="con
     }
 
 
-def _cases(scenes, routeset, predictor, cost_model, w, speeds, r_values, n_particles, seed, filter_kw):
+def _cases(scenes, routeset, filt, w, speeds, r_values, seed):
     cases = []
     for v in speeds:
         one, plan = constant_speed_ego(scenes, w, v, routeset)
         fe = feasibility(one, v, routeset)
-        steps = [_step(predictor, cost_model, routeset, one, 0, plan, r, n_particles, seed, **filter_kw) for r in r_values]
+        steps = _steps(filt, one, 0, plan, r_values, seed)
         cases.append({
             "ego_speed": float(v), "feasible": bool(fe.feasible), "avoidable_by_pred": bool(fe.b_brakes_ok),
             "collision_rate_cvae": float(steps[0].collision_rate_learned),
@@ -126,8 +142,10 @@ def corner_cases(scenes, routeset, predictor, cost_model, speeds=SPEEDS, r_value
     c = cands[rank]
     a = scenes.arrays
 
+    filt = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=seed, **filter_kw)
+
     def run(k):
-        return _cases(scenes, routeset, predictor, cost_model, k.window, speeds, r_values, n_particles, seed, filter_kw)
+        return _cases(scenes, routeset, filt, k.window, speeds, r_values, seed)
 
     per_scene = [run(k) for k in cands] if all_candidates else None
     cases = per_scene[rank] if all_candidates else run(c)
@@ -148,3 +166,36 @@ def corner_cases(scenes, routeset, predictor, cost_model, speeds=SPEEDS, r_value
             "mean_filter_rate": float(np.mean([x["collision_rate_filter"] for x in every])),
         }
     return out
+
+
+def real_cases(scenes, routeset, predictor, cost_model, r_values=(0.0, 1.0, 2.0), gap_m=3.0, n_particles=1000, seed=0,
+               **filter_kw):
+    """Corner cases from real windows, chosen without the MPC's bounds: every window whose
+    recorded futures come within ``gap_m`` (footprint gap) of each other, with the recorded ego
+    future as the plan; the CVAE's and the filter's collision rates with that plan per r."""
+    from particlepred.evaluation.metrics import path_heading
+    from particlepred.geometry.footprint import min_gap
+
+    a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
+    filt = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=seed, **filter_kw)
+    cases = []
+    for w in range(scenes.n_windows):
+        g = float(min_gap(a["pred_xy"][w, H : H + F], path_heading(a["pred_xy"][w, H - 1 : H + F], a["pred_psi"][w, H - 1]),
+                          *a["pred_dims"][w], a["ego_xy"][w, H : H + F],
+                          path_heading(a["ego_xy"][w, H - 1 : H + F], a["ego_psi"][w, H - 1]), *a["ego_dims"][w]))
+        if g >= gap_m:
+            continue
+        steps = _steps(filt, scenes, w, a["ego_xy"][w, H : H + F], r_values, seed)
+        cases.append({"window": int(w), "file": scenes.meta["files"][int(a["file"][w])], "ego_id": int(a["ego_id"][w]),
+                      "pred_id": int(a["pred_id"][w]), "recorded_gap_m": g,
+                      "collision_rate_cvae": float(steps[0].collision_rate_learned),
+                      "collision_rate_filter_by_r": {f"{r:g}": float(s.collision_rate) for r, s in zip(r_values, steps)}})
+    fails = [c for c in cases if c["collision_rate_cvae"] > 0]
+    return {"rule": f"recorded footprint gap under {gap_m:g} m within the horizon, the recorded ego future as plan",
+            "n_cases": len(cases), "n_cases_cvae_collides": len(fails),
+            "n_cases_filter_above_cvae": {f"{r:g}": sum(c["collision_rate_filter_by_r"][f"{r:g}"] > c["collision_rate_cvae"]
+                                                       for c in fails) for r in r_values},
+            "mean_rate_on_failed_cases": {"cvae": float(np.mean([c["collision_rate_cvae"] for c in fails])) if fails else None,
+                                          **{f"filter_r{r:g}": float(np.mean([c["collision_rate_filter_by_r"][f"{r:g}"] for c in fails]))
+                                             if fails else None for r in r_values}},
+            "cases": cases}

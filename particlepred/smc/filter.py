@@ -135,6 +135,11 @@ class PredictionFilter:
         self._stepped = None  # the pair's observation times at the last update step
         self.flags = deque(maxlen=1000)  # what was dropped or replaced (observations, plans), with why
 
+    def reseed(self, seed):
+        """Restart the filter's numpy and torch generators from ``seed`` (common random numbers)."""
+        self.rng = np.random.default_rng(seed)
+        self.torch_generator.manual_seed(seed)
+
     # -- filterpy-style verbs -----------------------------------------------------------------
     def track(self, ego_id, pred_id, buffer=None):
         """Choose the pair that :meth:`update` predicts (and optionally a shared buffer)."""
