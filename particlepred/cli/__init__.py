@@ -91,6 +91,8 @@ def build_parser():
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
     p.add_argument("--obs-sigma", type=float, default=None,
                    help="with --filter: observation noise floor, m (default: fitted)")
+    p.add_argument("--plan", choices=["recorded", "constant-speed"], default="recorded",
+                   help="with --filter: the ego's plan, its recorded future (default) or holding its velocity")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")

@@ -123,10 +123,11 @@ def cmd_evaluate(args):
         from particlepred.evaluation.filter_eval import METHODS
 
         fe = evaluate_filter(pred, cost_model, scenes, rs, n_particles=args.filter_particles, seed=args.seed,
-                             pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma)
+                             pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma, plan=args.plan)
         for name in METHODS:
             result["methods"][name] = fe[name]
         result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"], "obs_sigma_m": args.obs_sigma,
+                                    "plan": args.plan,
                                     "evidence_gain": fe["evidence_gain"]}
     if args.json:
         write_json(result, args.json)

@@ -85,8 +85,12 @@ def _bootstrap(per_pair_a, per_pair_b, rng, n_boot=2000):
 
 
 def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, seed=0, pair_stride=1,
-                    methods=METHODS, bandwidths=(), **filter_kw):
+                    methods=METHODS, bandwidths=(), plan="recorded", **filter_kw):
     """Stream every ``pair_stride``-th pair of ``scenes`` through each method.
+
+    ``plan``: ``"recorded"`` (the ego's recorded future, which reacts to the pred and so leaks
+    a little of the answer) or ``"constant-speed"`` (the counterfactual ego holding its current
+    velocity).
 
     Returns
     -------
@@ -99,6 +103,11 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
     """
     a, H = scenes.arrays, scenes.n_hist
     F = predictor.n_future
+    if plan not in ("recorded", "constant-speed"):
+        raise ValueError(f"plan must be 'recorded' or 'constant-speed', got {plan!r}")
+    t = 0.2 * np.arange(1, F + 1)
+    plans = (a["ego_xy"][:, H : H + F] if plan == "recorded"
+             else a["ego_xy"][:, H - 1, None] + a["ego_v"][:, H - 1, None] * t[None, :, None])
     pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
     out, per_pair, log_l, by_bw = {}, {}, {}, {float(h): [] for h in bandwidths}
     interacting = None
@@ -126,7 +135,7 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
                     floor = f.model.obs_floor_m**2 * np.eye(2)  # scored as the filter scores it
                     for h in by_bw:
                         by_bw[h].append(float(type(lrn)(lrn.xy, lrn.weights, h).logpdf_xy(0, obs[None], floor)[0]))
-                r = f.step(scenes, w, ego_plan=a["ego_xy"][w, H : H + F])
+                r = f.step(scenes, w, ego_plan=plans[w])
                 if np.isfinite(r.log_l).all():
                     seq.append(r.log_l)
                     ev = r.log_l[1] if name == "filter_learned_only" else r.log_evidence
