@@ -375,3 +375,43 @@ def test_the_rational_share_is_the_mode_probability_where_safety_is_negligible(s
     c = np.concatenate([m.mpc.state_costs(lrn.s, lrn.d, rat.problem, terms="safety"), rat.safety_at_optima])
     assert c.max() - c.min() < 0.1  # the premise: the interaction is negligible here
     assert res.rational_share == pytest.approx(r / (1 + r), abs=0.05)
+
+
+def test_a_non_finite_history_is_refused_before_any_state_changes(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    f = _filter(stream, ft_routes, seed=0)
+    f.step(scenes, ws[0], ego_plan=scenes.ego_xy[ws[0], 6:])
+    before_p, before_prev = f.ratio.p.copy(), f._previous
+    bad = scenes.take(np.array([ws[1]]))
+    bad.arrays["pred_xy"][0, 4] = np.nan
+    with pytest.raises(ValueError, match="non-finite pred_xy"):
+        f.step(bad, 0, ego_plan=scenes.ego_xy[ws[1], 6:])
+    np.testing.assert_array_equal(f.ratio.p, before_p)
+    assert f._previous is before_prev
+    r = f.step(scenes, ws[1], ego_plan=scenes.ego_xy[ws[1], 6:])  # the stream goes on
+    assert r.ratio_updated and np.isfinite(r.pred_xy).all()
+    with pytest.raises(ValueError, match="min_survivors"):
+        _filter(stream, ft_routes, min_survivors=0)
+
+
+def test_a_reused_filter_gives_what_a_fresh_one_gives(stream, ft_routes):
+    """The experiments step one filter at many (r, scene): the MPC's solver must not carry one
+    problem's solution into the next, so the order of problems does not change any output."""
+    scenes, ws, _, _ = stream
+    shared = _filter(stream, ft_routes, seed=2, ratio=FixedRatio(1.0))
+    for w in ws[::-1]:  # a different problem first
+        shared.step(scenes, w, ego_plan=scenes.ego_xy[w, 6:])
+    shared.reset()
+    shared.reseed(2)
+    a = shared.step(scenes, ws[0], ego_plan=scenes.ego_xy[ws[0], 6:])
+    b = _filter(stream, ft_routes, seed=2, ratio=FixedRatio(1.0)).step(scenes, ws[0], ego_plan=scenes.ego_xy[ws[0], 6:])
+    np.testing.assert_array_equal(a.pred_xy, b.pred_xy)
+
+
+def test_a_zero_weight_kernel_next_to_the_observation_does_not_give_nan():
+    from particlepred.smc.densities import LearnedDensity
+
+    d = LearnedDensity(np.array([[[0.0, 0.0]], [[0.1, 0.0]]]), np.array([0.0, 1.0]), 0.002)
+    alone = LearnedDensity(np.array([[[0.1, 0.0]]]), np.array([1.0]), 0.002)
+    v = d.logpdf_xy(0, np.zeros((1, 2)))
+    assert np.isfinite(v).all() and v[0] == pytest.approx(alone.logpdf_xy(0, np.zeros((1, 2)))[0], rel=1e-12)

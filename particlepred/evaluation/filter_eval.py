@@ -41,8 +41,9 @@ def energy_score(samples, truth, rng, m=200):
     """Energy score of trajectories (N, F, 2) against the truth (F, 2), on ``m`` of them."""
     x = samples[rng.choice(len(samples), min(m, len(samples)), replace=False)].reshape(-1, truth.size)
     y = truth.reshape(-1)
+    k = len(x)
     a = np.linalg.norm(x - y, axis=1).mean()
-    b = np.linalg.norm(x[:, None] - x[None], axis=-1).mean()
+    b = np.linalg.norm(x[:, None] - x[None], axis=-1).sum() / max(k * (k - 1), 1)  # the unbiased pair term
     return float(a - 0.5 * b)
 
 
@@ -73,7 +74,9 @@ def _summary(rows, idx):
 
 def _bootstrap(per_pair_a, per_pair_b, rng, n_boot=2000):
     """Paired bootstrap over pairs of the difference of mean evidence per step: (mean, lo, hi)."""
-    keys = [k for k in per_pair_a if k in per_pair_b and len(per_pair_a[k])]
+    # the methods assimilate the same observations of a pair (same seeds, same windows); a pair
+    # whose counts differ is left out rather than paired by position
+    keys = [k for k in per_pair_a if k in per_pair_b and len(per_pair_a[k]) and len(per_pair_a[k]) == len(per_pair_b[k])]
     da = np.array([np.sum(np.array(per_pair_a[k]) - np.array(per_pair_b[k])) for k in keys])
     n = np.array([len(per_pair_a[k]) for k in keys])
     if not len(keys):

@@ -65,9 +65,10 @@ class RationalDensity:
         """Build it from an :class:`~particlepred.planning.mpc.MPC` and its result on ``problem``."""
         x = to_block(result.u)
         H = mpc.Hq.copy()
-        if mpc.cost.w_nl.any():
+        if mpc.cost.w_nl.any() and not result.fallback:
             hn = mpc.cost.nonlinear(x, problem, hessian=True)[2]
-            H += sum(w * positive_part(h) for w, h in zip(mpc.cost.w_nl, hn) if w)
+            if np.isfinite(hn).all():  # else (a bad state) the habit terms' spread alone
+                H += sum(w * positive_part(h) for w, h in zip(mpc.cost.w_nl, hn) if w)
         cov_x = np.linalg.inv(H)
         cov_x = 0.5 * (cov_x + cov_x.T)
         F = problem.n
@@ -97,7 +98,7 @@ class RationalDensity:
         d = p.d_nom + xc[:, F:] @ rollout_matrices(F, p.dt)[1].T
         return np.stack([s, d], -1), path_xy(p, s, d), float(clipped.mean())
 
-    def _frame(self, t, xy, path):
+    def _frame(self, xy, path):
         s, d = path.to_frenet(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
         th, kap = path.heading_at(s), path.curvature_at(s)
         scale = 1.0 - kap * d
@@ -112,7 +113,7 @@ class RationalDensity:
         ``path`` is the :class:`~particlepred.geometry.refpath.ReferencePath` of the problem;
         ``obs_cov`` (2, 2), a tracker's position covariance, is rotated into the path frame and added.
         """
-        sd, J, detj = self._frame(t, xy, path)
+        sd, J, detj = self._frame(xy, path)
         S = np.broadcast_to(self.cov_sd[t], (len(sd), 2, 2)).copy()
         if obs_cov is not None:
             S += J @ np.asarray(obs_cov, dtype=np.float64) @ np.swapaxes(J, -1, -2)

@@ -31,6 +31,7 @@ from particlepred.planning.cost import from_block, to_block
 from particlepred.planning.features import offsets, rollout, stacked_matrices
 
 A_MIN, A_MAX, W_MAX = -4.0, 2.5, 1.0
+RHO0 = 0.1  # OSQP's initial ADMM step size (its default)
 
 
 @dataclass
@@ -83,7 +84,7 @@ class _OSQPSubproblem:
         n = 2 * self.F
         self.solver = osqp.OSQP()
         self.solver.setup(self.P, np.zeros(n), self.A, -np.ones(n + self.F), np.ones(n + self.F), verbose=False,
-                          eps_abs=1e-7, eps_rel=1e-7, polishing=False, warm_starting=True, max_iter=20000)
+                          eps_abs=1e-7, eps_rel=1e-7, polishing=False, warm_starting=True, max_iter=20000, rho=RHO0)
 
     def __getstate__(self):  # an OSQP solver object cannot be pickled: rebuild it on unpickle
         return {k: v for k, v in self.__dict__.items() if k != "solver"}
@@ -91,6 +92,12 @@ class _OSQPSubproblem:
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._setup()
+
+    def restart(self, x):
+        """Forget the last problem's solution: the solver warm-starts from ``x`` (2F,) and zero
+        duals, so a problem's optimum does not depend on which problem was solved before."""
+        self.solver.warm_start(x=np.asarray(x, dtype=np.float64), y=np.zeros(3 * self.F))
+        self.solver.update_settings(rho=RHO0)  # OSQP adapts its step size across solves: start it afresh
 
     def solve(self, q_lin, lo, hi, vlo):
         n = 2 * self.F
@@ -214,6 +221,8 @@ class MPC:
                     and np.isfinite(p.d_nom).all() and np.isfinite(p.ego_xy).all()):
                 raise ValueError("non-finite state or plan")
             x = np.zeros(2 * self.F) if u0 is None or not self.feasible(u0, p) else to_block(u0)
+            if self.backend == "osqp":
+                self.sub.restart(x)
             best = x
             best_c, best_g = self._cost_grad(best, p)
             best_ok = self.feasible(from_block(best), p)

@@ -48,12 +48,14 @@ class LearnedDensity:
     def logpdf_xy(self, t, pts, obs_cov=None):
         """Log density at step ``t`` (0-based) of points (P, 2) -> (P,)."""
         S = self.bandwidth_m**2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
-        r = np.asarray(pts, dtype=np.float64)[:, None, :] - self.xy[None, :, t]
+        keep = self.weights > 0  # a zero-weight kernel adds nothing (and must not meet exp(+large) * 0)
+        w = self.weights[keep]
+        r = np.asarray(pts, dtype=np.float64)[:, None, :] - self.xy[None, keep, t]
         Si = np.linalg.inv(S)
         m = np.einsum("pki,ij,pkj->pk", r, Si, r)
         # log Σ_k w_k exp(-m/2) / (2π sqrt|S|), shifted by the nearest sample for stability
-        lo = np.where(self.weights > 0, m, np.inf).min(axis=1, keepdims=True)
-        return (np.log(np.exp(-0.5 * (m - lo)) @ self.weights) - 0.5 * lo[:, 0] - np.log(2 * np.pi)
+        lo = m.min(axis=1, keepdims=True)
+        return (np.log(np.exp(-0.5 * (m - lo)) @ w) - 0.5 * lo[:, 0] - np.log(2 * np.pi)
                 - 0.5 * np.log(np.linalg.det(S)))
 
 

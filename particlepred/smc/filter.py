@@ -13,7 +13,8 @@ what the particles are and how they are weighted. One :meth:`PredictionFilter.st
    ``keep_tol_m`` of the ego plan (N_s; fewer than ``min_survivors`` widens to the nearest, flagged);
 2. the rational hypothesis: the MPC optimum on each of the pred's candidate routes and its
    Laplace density, mixed by the route posterior;
-3. N_R = r·N_s rational draws, r = π / (1 − π) with π the predicted mode probability;
+3. N_R = max(round(π·N), 1) rational draws, π the predicted mode probability (floored at 2 %,
+   so that the rational hypothesis always has particles; r = π / (1 − π) = P_opt / P_s);
 4. log-weights (target over proposal, :mod:`~particlepred.smc.model`);
 5. resample N (systematic by default, from the filter's generator).
 
@@ -44,7 +45,7 @@ class StepResult:
 
     pred_xy: np.ndarray
     pred_sd: np.ndarray
-    weights: np.ndarray  # normalised weights before resampling, (N_s + N_opt,)
+    weights: np.ndarray  # normalised weights before resampling, (n_kept + n_opt,)
     ess: float
     n_s: int  # samples that satisfied the plan
     n_kept: int  # samples used (>= n_s when widened)
@@ -199,12 +200,12 @@ class PredictionFilter:
             return None
         if self._stepped is not None and abs(t_pred - self._stepped - DT) > 1e-6:
             self._previous = None  # a gap: the last step's prediction is not for this time
-        self._stepped = t_pred
         cov = self.buffer.tracks[self.pair[1]][-1].covariance
         if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
             self.flags.append(f"pred {self.pair[1]} at t={t_pred}: covariance is not a finite 2x2 matrix, ignored")
             cov = None
         self.last = self.step(window, 0, ego_plan, obs_cov=cov)
+        self._stepped = t_pred  # only once the step ran: a refused plan leaves the stream where it was
         return self.last
 
     def predict(self):
@@ -227,10 +228,15 @@ class PredictionFilter:
 
         m = self.model
         plan, bad_plan = m.check_plan(ego_plan)  # a misshapen plan raises before any state changes
-        if bad_plan:
-            self.flags.append("ego_plan has NaN or inf: the ego's predicted marginal stands in")
         H = scenes.n_hist
         one = scenes.take(np.array([w]))
+        a1 = one.arrays
+        odd = [k for k in ("pred_xy", "ego_xy", "pred_v", "ego_v", "pred_psi", "ego_psi", "pred_dims", "ego_dims")
+               if not np.isfinite(a1[k][0, :H] if a1[k].ndim > 2 or k.endswith("psi") else a1[k][0]).all()]
+        if odd:  # refused before any state changes: the filter's state stays the last step's
+            raise ValueError(f"window {w}: non-finite {', '.join(odd)} in the history; nothing was stepped")
+        if bad_plan:
+            self.flags.append("ego_plan has NaN or inf: the ego's predicted marginal stands in")
         obs = one.arrays["pred_xy"][0, H - 1]
         updated, log_l = False, (float("nan"), float("nan"))
         if self._previous is not None and np.isfinite(obs).all():

@@ -12,9 +12,10 @@ predicted mode probability). The particle set is to represent
 p_L the CVAE's joint futures conditioned on the ego's plan, p_R the rational density
 (:mod:`~particlepred.planning.density`), C_safe the IRL cost's interaction and collision terms,
 ΔC_safe = C_safe − min over the candidates. The proposal draws N_s learned samples (those of
-the N CVAE draws that satisfy the plan) and N_R = round(π·N) rational ones. A particle's
-weight is its component's mass over its count, times target over proposal within the
-component: (1 − π)/N_s · exp(−ΔC_safe) for a learned sample, π/N_R for a rational draw (p_R
+the N CVAE draws that satisfy the plan, or the ``min_survivors`` nearest) and
+N_R = max(round(π·N), 1) rational ones. A particle's weight is its component's mass over its
+count, times target over proposal within the component: (1 − π)/N_s · exp(−ΔC_safe) for a
+learned sample, π/N_R for a rational draw (p_R
 already contains the interaction: counting it again would be double). With N_R = r·N_s,
 r = π/(1 − π), the masses are equal and these are the paper's N_opt = r·N_s copies. So
 
@@ -28,8 +29,8 @@ r = π/(1 − π), the masses are equal and these are the paper's N_opt = r·N_s
   population's habits.
 
 Other weightings are named options: ``"paper"`` (exp(−C) on every particle, the full cost),
-``"tempered"`` (exp(−ρ·C_safe) on learned samples) and ``"copies"`` (no cost weights: what the
-rational copies do alone).
+``"tempered"`` (exp(−π·C_safe) on learned samples) and ``"copies"`` (no cost weights: what the
+rational draws do alone). Every option carries the component masses.
 
 **The two predictive densities** the regime posterior scores each new observation with are the
 output's own components: the rational density (mixed over routes) and a Gaussian kernel density
@@ -123,6 +124,8 @@ class PairModel:
             raise ValueError(f"temperature must be finite and > 0, got {temperature!r}")
         if cost_model.n_steps != predictor.n_future:
             raise ValueError(f"the cost plans {cost_model.n_steps} steps, the CVAE predicts {predictor.n_future}")
+        if not (int(min_survivors) >= 1 and int(n_particles) >= int(min_survivors)):
+            raise ValueError(f"need 1 <= min_survivors <= n_particles, got {min_survivors!r} and {n_particles!r}")
         if not (np.isfinite(bandwidth_m) and bandwidth_m > 0 and np.isfinite(obs_floor_m) and obs_floor_m >= 0):
             raise ValueError(f"bandwidth_m must be > 0 and obs_floor_m >= 0, got {bandwidth_m!r}, {obs_floor_m!r}")
         if rational == "null":
@@ -257,8 +260,7 @@ class PairModel:
         """(rational, learned) predictive densities of the output's two components."""
         from particlepred.smc.resampling import normalized
 
-        w = normalized(logw_learned) if np.isfinite(logw_learned).any() else np.full(len(logw_learned), 1 / len(logw_learned))
-        return rat.density, LearnedDensity(lrn.pred_xy[lrn.keep], w, self.bandwidth_m)
+        return rat.density, LearnedDensity(lrn.pred_xy[lrn.keep], normalized(logw_learned), self.bandwidth_m)
 
     def score(self, densities, obs, obs_cov=None):
         """(log p_R, log p_L) of the observed position ``obs`` (2,) at the first predicted step."""

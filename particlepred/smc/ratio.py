@@ -1,4 +1,11 @@
-"""The ratio r = N_opt / N_s as a hidden state: a grid posterior over ρ = P(rational).
+"""A fixed r for experiments, and the first wave's mixture posterior over ρ (kept for comparison).
+
+The filter's ρ is :class:`~particlepred.smc.regime.RegimePosterior`; :class:`FixedRatio` fixes
+r for the paper's sweep. :class:`RatioPosterior` below is the first wave's mixture posterior,
+kept to show why it crawled (its mean falls as 1/(k + 2) whatever the data); the filter does
+not take it (it scores linear likelihoods and has no rational share).
+
+The ratio r = N_opt / N_s as a hidden state: a grid posterior over ρ = P(rational).
 
 r = ρ / (1 - ρ) = P_opt / P_s. The paper's text writes r = P_s / P_opt, but its experiment
 (the collision rate falls as r grows) only fits r = P_opt / P_s: more optimal particles, fewer

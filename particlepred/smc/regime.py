@@ -17,8 +17,10 @@ ones: there the CVAE's density is in-sample). Why the old mixture posterior craw
 ρ·L_R + (1 − ρ)·L_L an observation impossible under R still has likelihood (1 − ρ)·L_L, so
 the posterior multiplies by (1 − ρ) each step and its mean falls as 1/(k + 2).
 
-The prior on ρ is a Beta with mean ρ₀ and ``concentration`` a + b (2 with ρ₀ = 0.5 is uniform);
-the first mode is drawn from it.
+The prior on ρ is a Beta with mean ρ₀ and ``concentration`` a + b (2 with ρ₀ = 0.5 is uniform),
+each grid cell given its Beta mass; the first mode is drawn from it. The cells' centres stand for
+their ρ, so where a or b < 1 puts most mass in the end cell the grid's prior mean is biased
+toward that cell's centre (0.0144 on a 101-point grid for ρ₀ = 0.01).
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ class RegimePosterior:
     concentration : float
         a + b of the Beta prior on ρ.
     forgetting : float
-        Per-step forgetting of the propensity toward its prior, in [0, 1).
+        Per-step forgetting toward the prior, in [0, 1): the joint grid is mixed with the prior
+        joint, so the propensity (and with it the mode) drifts back to the prior.
     n_grid : int
     r_max : float
         Cap of r = π̄ / (1 − π̄) for N_opt.
@@ -162,7 +165,7 @@ class RegimePosterior:
 
     @property
     def r(self):
-        """r = share / (1 − share) = N_opt / N_s."""
+        """r = share / (1 − share) = P_opt / P_s, the ratio of the two components' masses."""
         s = self.share
         return float(s / (1.0 - s))
 
