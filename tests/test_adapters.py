@@ -51,14 +51,16 @@ def test_odd_observations_are_described_not_raised(change, word):
 
 def test_recorder_exports():
     class R:
-        rho_mean, rho_ci90, n_s = 0.3, (0.1, 0.6), 50
+        rho_mean, rho_ci90, n_s, p_rational_now = 0.3, (0.1, 0.6), 50, 0.9
         pred_xy = np.ones((4, 5, 2))
+        rho_posterior = np.full(101, 1 / 101)
 
-    rec = Recorder(["rho_mean", "rho_ci90", "n_s", "mean_prediction"])
+    rec = Recorder(["rho_mean", "rho_ci90", "n_s", "p_rational_now", "rho_posterior", "mean_prediction"])
     for k in range(3):
         rec.record(0.2 * k, R())
     out = rec.to_numpy()
     assert out["rho_ci90"].shape == (3, 2) and out["mean_prediction"].shape == (3, 5, 2)
+    assert out["rho_posterior"].shape == (3, 101) and out["p_rational_now"].tolist() == [0.9] * 3
     with pytest.raises(ValueError, match="unknown"):
         Recorder(["nope"])
     import pandas as pd  # in the test extra; the library itself only needs it for to_pandas()

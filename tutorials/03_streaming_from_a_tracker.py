@@ -91,7 +91,7 @@ pair_times = sorted(t for t, rs in rows.items() if {EGO, PRED} <= {int(r["track_
 
 def stream(model, noise, seed=0):
     f = PredictionFilter(model, cost, routes, n_particles=500, seed=seed).track(EGO, PRED)
-    rec = Recorder(["rho_mean", "rho_ci90", "n_s", "n_opt", "ess", "collision_rate", "mean_prediction"])
+    rec = Recorder(["rho_mean", "rho_ci90", "p_rational_now", "n_s", "n_opt", "ess", "collision_rate", "mean_prediction"])
     trackers, rng, err = {}, np.random.default_rng(seed), []
     for t_ms in range(pair_times[0] - 2000, pair_times[-1] - 200, 200):  # tracks start before the pair exists
         res = f.update(observe(t_ms, trackers, noise, rng))
@@ -109,17 +109,20 @@ for name, model, noise in (("cvae-ft-1s", cvae, 0.0), ("cvae-ft-1s", cvae, 0.1),
     table = rec.to_pandas()
     assert len(table) > 5 and np.isfinite(rec.to_numpy()["mean_prediction"]).all()
     print(f"{name}, position noise {noise:.2f} m: {len(table)} steps, 0.2 s error of the mean: median "
-          f"{np.median(err):.3f} m; rho {table.rho_mean.iloc[0]:.2f} -> {table.rho_mean.iloc[-1]:.2f}")
+          f"{np.median(err):.3f} m; rho {table.rho_mean.iloc[0]:.2f} -> {table.rho_mean.iloc[-1]:.2f}, "
+          f"P(rational now) mean {table.p_rational_now.mean():.2f}")
 print(table[["t", "rho_mean", "n_s", "n_opt", "ess"]].head(6).round(3).to_string(index=False))
 assert errors["cvae-ft-1s", 0.0] < 0.05 and errors["cvae-ft-1s-tracked", 0.1] < errors["cvae-ft-1s", 0.1]
 
 # %% [markdown]
 # On the recording's own (smoothed) positions the learned samples explain each new position
-# to millimetres and ρ falls. With 10 cm of tracker noise `cvae-ft-1s`, trained on smoothed
-# tracks, misses by decimetres and ρ climbs towards the MPC optimum. `cvae-ft-1s-tracked` was
-# also trained on windows sent through such a tracker (`particlepred train ... --tracker-noise
-# 0.15`): its miss is about the tracker's own error, and ρ falls as on clean tracks. Use it behind
-# a real tracker; on the dataset's smooth tracks it is nearly as good (see the README).
+# to millimetres and the mode stays mostly learned. With 10 cm of tracker noise `cvae-ft-1s`,
+# trained on smoothed tracks, misses by decimetres, the mode turns rational (the learned samples
+# explain the noisy positions worse), and since the rational nominal comes from the same KF
+# tuned on clean tracks the set's mean misses by more still. `cvae-ft-1s-tracked` was also
+# trained on windows sent through such a tracker (`particlepred train ... --tracker-noise
+# 0.15`): its miss is about the tracker's own error, and the mode stays learned as on clean
+# tracks. Use it behind a real tracker; on the dataset's smooth tracks it is nearly as good.
 
 # %% [markdown]
 # ## The corner cases (paper Sec. IV-B-3)

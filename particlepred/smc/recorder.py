@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-QUANTITIES = ("rho_mean", "rho_ci90", "r", "ess", "n_s", "n_opt", "collision_rate", "mean_prediction")
+QUANTITIES = ("rho_mean", "rho_ci90", "p_rational_now", "rational_share", "rho_posterior", "r", "ess", "n_s", "n_opt",
+              "collision_rate", "mean_prediction")
 
 
 class Recorder:
