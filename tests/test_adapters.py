@@ -68,3 +68,18 @@ def test_recorder_exports():
     df = rec.to_pandas()
     assert len(df) == 3 and "rho_ci90_1" in df.columns and isinstance(df, pd.DataFrame)
     assert df["n_s"].tolist() == [50, 50, 50]
+
+
+def test_one_import_exposes_the_filter_without_loading_torch_or_numba():
+    import subprocess
+    import sys
+
+    code = ("import sys, particlepred as pp; assert 'torch' not in sys.modules and 'numba' not in sys.modules; "
+            "from particlepred.smc.filter import PredictionFilter; from particlepred.smc.regime import RegimePosterior; "
+            "assert pp.PredictionFilter is PredictionFilter and pp.RegimePosterior is RegimePosterior; "
+            "assert {'Observation', 'Recorder', 'FixedRatio', 'CostModel', 'StepResult'} <= set(pp.__all__)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+    import particlepred as pp
+
+    with pytest.raises(AttributeError, match="no attribute"):
+        pp.not_a_name  # noqa: B018
