@@ -138,6 +138,8 @@ def test_evaluate_with_the_filter_streams_pairs_and_scores_both_parts(tmp_path):
     assert gain["ci95"][0] <= gain["mean"] <= gain["ci95"][1]
     assert main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model",
                  str(models_dir() / "cvae-ft-1s"), "--filter"]) == 2  # needs --irl
+    assert main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+                 "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--filter", "--obs-sigma", "inf"]) == 2
 
 
 def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
@@ -258,3 +260,12 @@ def test_stream_options_change_how_rho_moves(tmp_path):
     assert main(base + ["--forgetting", "1.5"]) == 2
     assert main(base + ["--rho0", "1.0"]) == 2 and main(base + ["--switch-rate", "0.01"]) == 2
     assert main(base + ["--obs-sigma", "-1"]) == 2 and main(base + ["--obs-sigma", "inf"]) == 2
+
+
+def test_commands_refuse_a_cost_of_another_horizon(capsys):
+    from particlepred.resources import models_dir
+
+    for cmd in (["stream", "--files", "033"], ["fit-regime", "--files", "033", "--out", "x.json"]):
+        rc = main([cmd[0], "--data-dir", str(data_dir()), *cmd[1:], "--model", str(models_dir() / "cvae-ft-1s"),
+                   "--irl", str(models_dir() / "irl-ft-3s" / "cost.json")])
+        assert rc == 2 and "the cost plans 3 s" in capsys.readouterr().err

@@ -54,13 +54,22 @@ def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=
     return out, posts
 
 
+def _check_horizons(cost, pred, args):
+    if cost.n_steps != pred.n_future:
+        raise ParticlepredError(f"{args.irl}: the cost plans {cost.n_steps * cost.dt:g} s, {args.model} predicts "
+                                f"{pred.n_future * 0.2:g} s; pass the cost of the model's horizon")
+
+
 def cmd_stream(args):
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.smc.regime import MIN_SWITCH_RATE
     from particlepred.viz import plot_rho_history, save_figure
 
+    from particlepred.planning.irl import CostModel
+
     pred = CVAEPredictor.load(args.model)
+    _check_horizons(CostModel.load(args.irl), pred, args)
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)[:1]
@@ -109,6 +118,7 @@ def cmd_fit_regime(args):
     from particlepred.smc.regime import fit_regime
 
     pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
+    _check_horizons(cost, pred, args)
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)

@@ -83,6 +83,8 @@ def cmd_evaluate(args):
                                     f"predicts {pred.n_future * 0.2:g} s; pass the cost fitted for --horizon {horizon:g}")
     if args.filter and not args.irl:
         raise ParticlepredError("--filter needs the IRL cost: add --irl")
+    if args.obs_sigma is not None and not (np.isfinite(args.obs_sigma) and 0 <= args.obs_sigma <= 10):
+        raise ParticlepredError(f"--obs-sigma must be in [0, 10] m, got {args.obs_sigma}")
     if args.card and args.tracker_noise:
         raise ParticlepredError("--card records the model's clean-track metrics: drop --tracker-noise")
     rs = _load_routes(args)
