@@ -124,10 +124,10 @@ def test_the_mpc_returns_its_best_feasible_iterate():
         cost_grad = mpc._cost_grad
 
         def spy(x, p, cost_grad=cost_grad, mpc=mpc, seen=seen):
-            c, g = cost_grad(x, p)
+            c, g, h = cost_grad(x, p)
             if mpc.feasible(np.stack([x[:F], x[F:]], -1), p, tol=1e-6):
                 seen.append(c)
-            return c, g
+            return c, g, h
 
         mpc._cost_grad = spy
         r = mpc.optimum(p)

@@ -147,9 +147,6 @@ def test_the_collision_term_keeps_the_footprints_apart(real):
         assert hard.cost.nonlinear(to_block(b.u), p)[0][1] < 1e-2
 
 
-@pytest.mark.xfail(strict=True, reason="mpc.py SCP with the collision term (fit.COLLISION_WEIGHT = 1000): on the 6 "
-                                       "parked-ego problems below the default MPC stops 6-25 % above the SLSQP optimum "
-                                       "after its 15 iterations (max_iter=50: 0.3-21 %)")
 def test_the_mpc_reaches_the_optimum_with_the_collision_term(real):
     from particlepred.planning.fit import COLLISION_WEIGHT
 

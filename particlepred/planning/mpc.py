@@ -6,9 +6,10 @@ a QP whose matrix is fixed per cost: by default it is set up once on OSQP's own 
 solve only updates the linear term and the bounds; the same QP is also kept as a cvxpy problem
 in DPP form (square-rooted weights as constants, the problem's offsets as Parameters), the
 readable reference. The non-convex interaction and collision terms are handled by sequential
-convex programming: linearise them at the current iterate, add a tiny proximal term and a
-trust region (1 to start, doubled after an accepted step, halved after a rejected one), solve,
-keep the step if the true cost fell.
+quadratic programming: at the current iterate, their gradient and their Hessian's positive
+part enter the QP (P's values are updated in place), with a tiny proximal term and a trust
+region (1 to start, doubled after an accepted step, halved after a rejected one); keep the step
+if the true cost fell.
 
 Bounds, on the absolute controls: braking up to 4 m/s² (the paper's), accelerating up to
 2.5 m/s², |lateral speed| <= 1 m/s, v >= 0. Each box bound is widened to include the nominal's
@@ -72,7 +73,14 @@ class _OSQPSubproblem:
         from scipy import sparse
 
         self.F, self.dt, self.rho = F, dt, rho
-        self.P = sparse.triu(sparse.csc_matrix(Hq + 2 * rho * np.eye(2 * F)), format="csc")
+        n = 2 * F
+        # the whole upper triangle as the pattern (explicit zeros kept), so that an SQP step can
+        # add the safety terms' curvature by updating P's values in place
+        iu = np.triu_indices(n)
+        self.P0 = Hq + 2 * rho * np.eye(n)
+        self.P = sparse.coo_matrix((self.P0[iu], iu), shape=(n, n)).tocsc()
+        self._rows, self._cols = self.P.indices.copy(), np.repeat(np.arange(n), np.diff(self.P.indptr))
+        self._curved = False
         L = np.tril(np.ones((F, F)))
         self.A = sparse.vstack([sparse.eye(2 * F), sparse.csc_matrix(np.hstack([dt * L, np.zeros((F, F))]))],
                                format="csc")
@@ -99,8 +107,12 @@ class _OSQPSubproblem:
         self.solver.warm_start(x=np.asarray(x, dtype=np.float64), y=np.zeros(3 * self.F))
         self.solver.update_settings(rho=RHO0)  # OSQP adapts its step size across solves: start it afresh
 
-    def solve(self, q_lin, lo, hi, vlo):
+    def solve(self, q_lin, lo, hi, vlo, H_extra=None):
         n = 2 * self.F
+        if H_extra is not None or self._curved:
+            P = self.P0 if H_extra is None else self.P0 + H_extra
+            self.solver.update(Px=P[self._rows, self._cols])
+            self._curved = H_extra is not None
         self.solver.update(q=q_lin, l=np.concatenate([lo, vlo]), u=np.concatenate([hi, np.full(self.F, np.inf)]))
         res = self.solver.solve(raise_error=False)
         status = res.info.status
@@ -122,16 +134,25 @@ class _CvxpySubproblem:
         self.q, self.lo, self.hi, self.vlo = (cp.Parameter(2 * F), cp.Parameter(2 * F), cp.Parameter(2 * F),
                                               cp.Parameter(F))
         L = np.tril(np.ones((F, F)))
+        # the SQP curvature of the safety terms, H = RᵀR, as ½‖R x − R x_k‖² (R a Parameter: DPP)
+        self.R, self.Rx = cp.Parameter((2 * F, 2 * F)), cp.Parameter(2 * F)
         obj = sum(cp.sum_squares(np.sqrt(w) * Mk @ self.x + ck) for w, Mk, ck in zip(w_quad, M, self.c))
-        obj = obj + self.q @ self.x + rho * cp.sum_squares(self.x)
+        obj = obj + self.q @ self.x + rho * cp.sum_squares(self.x) + 0.5 * cp.sum_squares(self.R @ self.x - self.Rx)
         cons = [self.x >= self.lo, self.x <= self.hi, dt * (L @ self.x[:F]) >= self.vlo]
         self.problem = cp.Problem(cp.Minimize(obj), cons)
         self.sqrt_w = np.sqrt(w_quad)
 
-    def solve(self, c, q_extra, lo, hi, vlo):
+    def solve(self, c, q_extra, lo, hi, vlo, H_extra=None, x_k=None):
         for par, ck, sw in zip(self.c, c, self.sqrt_w):
             par.value = sw * ck
         self.q.value, self.lo.value, self.hi.value, self.vlo.value = q_extra, lo, hi, vlo
+        n = 2 * self.F
+        if H_extra is None:
+            self.R.value, self.Rx.value = np.zeros((n, n)), np.zeros(n)
+        else:  # a symmetric square root of the positive semi-definite curvature
+            lam, vec = np.linalg.eigh(0.5 * (H_extra + H_extra.T))
+            R = (vec * np.sqrt(np.maximum(lam, 0.0))) @ vec.T
+            self.R.value, self.Rx.value = R, R @ x_k
         tol = {"eps_abs": 1e-7, "eps_rel": 1e-7} if self.solver_name == "OSQP" else {}
         self.problem.solve(solver=self.solver_name, warm_start=True, **tol)
         if self.problem.status not in ("optimal", "optimal_inaccurate") or self.x.value is None:
@@ -197,7 +218,7 @@ class MPC:
         c = self.cost(u, p) if cost is None else cost
         return MPCResult(u, s, d, v, xy, c, fallback, status, it, time.perf_counter() - t0)
 
-    def _subsolve(self, x_k, g_int, p, delta):
+    def _subsolve(self, x_k, g_int, p, delta, h_int=None):
         lo, hi, vlo = bounds(p)
         lo, hi = np.maximum(lo, x_k - delta), np.minimum(hi, x_k + delta)
         if (lo > hi).any():
@@ -206,9 +227,11 @@ class MPC:
         if self.backend == "osqp":
             M = stacked_matrices(self.cost.names, p.n, p.dt)
             q = 2 * np.einsum("k,kti,kt->i", self.cost.w_quad, M, offsets(self.cost.names, p)) + lin
-            return self.sub.solve(q, lo, hi, vlo)
+            if h_int is not None:  # SQP: the safety terms' (convexified) curvature around x_k
+                q = q - h_int @ x_k
+            return self.sub.solve(q, lo, hi, vlo, h_int)
         # cvxpy: rho ||x||^2 - 2 rho x_k.x == rho ||x - x_k||^2 up to a constant
-        return self.sub.solve(offsets(self.cost.names, p), lin, lo, hi, vlo)
+        return self.sub.solve(offsets(self.cost.names, p), lin, lo, hi, vlo, h_int, x_k)
 
     def optimum(self, p, u0=None):
         """Solve one problem; never raises on a bad problem (returns the flagged nominal).
@@ -224,14 +247,14 @@ class MPC:
             if self.backend == "osqp":
                 self.sub.restart(x)
             best = x
-            best_c, best_g = self._cost_grad(best, p)
+            best_c, best_g, best_h = self._cost_grad(best, p)
             best_ok = self.feasible(from_block(best), p)
             delta, status, it, converged = 1.0, "max_iter", 0, False
             for it in range(1, self.max_iter + 1):
-                cand, st = self._subsolve(best, best_g, p, delta)
+                cand, st = self._subsolve(best, best_g, p, delta, best_h)
                 if cand is None and not best_ok and delta < 10.0:
                     delta = 10.0  # an infeasible start (a nominal that would reverse): reach further
-                    cand, st = self._subsolve(best, best_g, p, delta)
+                    cand, st = self._subsolve(best, best_g, p, delta, best_h)
                 if cand is None:
                     if not best_ok:
                         raise RuntimeError(f"solver status {st}")
@@ -241,10 +264,10 @@ class MPC:
                 if step < 1e-6:
                     converged = True  # the subproblem's optimum is the current iterate
                     break
-                c, g = self._cost_grad(cand, p)
+                c, g, h = self._cost_grad(cand, p)
                 if c < best_c - 1e-12 or not best_ok:
                     gain = best_c - c
-                    best, best_c, best_g, best_ok = cand, c, g, True
+                    best, best_c, best_g, best_h, best_ok = cand, c, g, h, True
                     # small gain with room left in the trust region: converged; a step cut short
                     # by the region says nothing about convergence
                     if 0 <= gain < self.tol * max(1.0, abs(c)) and step < 0.99 * delta:
@@ -274,12 +297,24 @@ class MPC:
         return x
 
     def _cost_grad(self, x, p):
-        """(C(x), ∂ safety terms / ∂x): the quadratic part's gradient is the QP's own."""
+        """(C(x), ∂ safety terms / ∂x, their curvature or None): the quadratic part's gradient is
+        the QP's own. The safety terms' Hessian, projected to its positive part, makes each
+        subproblem an SQP step (Newton-like where the collision term's steep wall dominates: 6
+        iterations to SLSQP's optimum on a parked-ego problem where linearising alone stopped 1 %
+        above it after 15); it is used only while the footprints overlap (the collision term above
+        1e-6), elsewhere the interaction is linearised."""
         cq, _ = self.cost.quad_parts(x, p)
-        if not self.cost.w_nl.any():
-            return cq, np.zeros_like(x)
-        ci, gi, _ = self.cost.safety(x, p)
-        return cq + ci, gi
+        w = self.cost.w_nl
+        if not w.any():
+            return cq, np.zeros_like(x), None
+        v, g, _ = self.cost.nonlinear(x, p)
+        ci, gi = float(w @ v), w @ g
+        if w[1] * v[1] < 1e-6:  # no penetration: the interaction's mild curvature is linearised away
+            return cq + ci, gi, None
+        from particlepred.planning.irl import positive_part
+
+        hi = np.einsum("m,mij->ij", w, self.cost.nonlinear(x, p, hessian=True)[2])
+        return cq + ci, gi, positive_part(hi) if np.isfinite(hi).all() else None
 
 
 def _xy(p, s, d):
