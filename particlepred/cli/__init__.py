@@ -131,7 +131,7 @@ def build_parser():
     p.add_argument("--seed", type=_int_at_least(0), default=0)
     p.set_defaults(func=cmd_fit_regime)
 
-    from particlepred.experiments.commands import add_parsers
+    from particlepred.cli.experiments import add_parsers
 
     add_parsers(sub, _data_args, _int_at_least)
 

@@ -34,6 +34,13 @@ def _load_routes(args):
     return rs
 
 
+def check_horizons(cost, pred, args):
+    """One line when the cost file (``args.irl``) and the model (``args.model``) differ in horizon."""
+    if cost.n_steps != pred.n_future:
+        raise ParticlepredError(f"{args.irl}: the cost plans {cost.n_steps * cost.dt:g} s, {args.model} predicts "
+                                f"{pred.n_future * 0.2:g} s; pass the cost of the model's horizon")
+
+
 def _scenes_for(files, routes, n_future):
     from particlepred.scenes.build import build_scenes
     from particlepred.scenes.selection import Criteria

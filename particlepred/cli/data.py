@@ -75,6 +75,7 @@ def cmd_demo(args):
     write_json(s, os.path.join(args.out_dir, "summary.json"))
     print(f"  summary: {os.path.join(args.out_dir, 'summary.json')}")
     from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.irl import CostModel
     from particlepred.resources import models_dir
     from particlepred.viz import plot_rho_history
 
@@ -88,7 +89,7 @@ def cmd_demo(args):
     if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and model.exists() and cost.exists():
         first = scenes.subset_files(scenes.meta["files"][:1])
         print(f"prediction filter (N = 1000) along the longest pair of {first.meta['files'][0]}, ego plan = its recorded future:")
-        out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), cost)
+        out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), CostModel.load(cost))
         write_json(out, os.path.join(args.out_dir, "stream.json"))
         if args.json:
             write_json(out, args.json)

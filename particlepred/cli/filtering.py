@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.cli.common import _load_routes, _scenes_for, write_json
+from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, write_json
 from particlepred.errors import ParticlepredError
 
-def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=0, quiet=False, forgetting=0.0,
+
+def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, quiet=False, forgetting=0.0,
                  rho0=None, switch_rate=None, follows="recorded", switch_every=10, **filter_kw):
     """Run the filter along one pair of ``scenes`` (default: the longest stream); ``filter_kw``
     go to :class:`~particlepred.smc.filter.PredictionFilter`. With ``follows`` other than
     ``"recorded"`` the pred's observed positions after the first window are drawn from the named
-    hypothesis of the filter's own last prediction (the ego stays as recorded)."""
-    from particlepred.planning.irl import CostModel
+    hypothesis of the filter's own last prediction (the ego stays as recorded). ``cost`` is the
+    :class:`~particlepred.planning.costmodel.CostModel`."""
+    from particlepred.experiments.streams import stream_pair
     from particlepred.smc.filter import PredictionFilter
     from particlepred.smc.regime import RegimePosterior, pretrained_settings
 
@@ -30,9 +32,7 @@ def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=
     d = pretrained_settings(pred.n_future, filter_kw.get("rational", "irl"))
     ratio = RegimePosterior(d["rho0"] if rho0 is None else rho0, d["switch_rate"] if switch_rate is None else switch_rate,
                             forgetting=forgetting)
-    f = PredictionFilter(pred, CostModel.load(cost_path), rs, n_particles=n_particles, seed=seed, ratio=ratio, **filter_kw)
-    from particlepred.experiments.streams import stream_pair
-
+    f = PredictionFilter(pred, cost, rs, n_particles=n_particles, seed=seed, ratio=ratio, **filter_kw)
     results, who = stream_pair(f, scenes, ws, follows, switch_every, np.random.default_rng(seed + 1))
     steps = []
     for w, r, h in zip(ws, results, who):
@@ -54,22 +54,15 @@ def _stream_pair(scenes, rs, pred, cost_path, pair=None, n_particles=1000, seed=
     return out, posts
 
 
-def _check_horizons(cost, pred, args):
-    if cost.n_steps != pred.n_future:
-        raise ParticlepredError(f"{args.irl}: the cost plans {cost.n_steps * cost.dt:g} s, {args.model} predicts "
-                                f"{pred.n_future * 0.2:g} s; pass the cost of the model's horizon")
-
-
 def cmd_stream(args):
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.irl import CostModel
     from particlepred.smc.regime import MIN_SWITCH_RATE
     from particlepred.viz import plot_rho_history, save_figure
 
-    from particlepred.planning.irl import CostModel
-
-    pred = CVAEPredictor.load(args.model)
-    _check_horizons(CostModel.load(args.irl), pred, args)
+    pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
+    check_horizons(cost, pred, args)
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)[:1]
@@ -91,7 +84,7 @@ def cmd_stream(args):
         raise ParticlepredError(f"--rho0 must be in (0, 1), got {args.rho0}")
     if args.switch_rate is not None and not (np.isfinite(args.switch_rate) and MIN_SWITCH_RATE <= args.switch_rate <= 100):
         raise ParticlepredError(f"--switch-rate must be in [{MIN_SWITCH_RATE}, 100] per second, got {args.switch_rate}")
-    out, posts = _stream_pair(scenes, rs, pred, args.irl, pair, args.n_particles, args.seed, forgetting=args.forgetting,
+    out, posts = _stream_pair(scenes, rs, pred, cost, pair, args.n_particles, args.seed, forgetting=args.forgetting,
                               rho0=args.rho0, switch_rate=args.switch_rate, follows=args.pred_follows,
                               switch_every=args.switch_every, obs_sigma_m=args.obs_sigma, weighting=args.weighting)
     out.update(scenario=args.scenario, forgetting=args.forgetting, obs_sigma_m=args.obs_sigma, weighting=args.weighting)
@@ -118,7 +111,7 @@ def cmd_fit_regime(args):
     from particlepred.smc.regime import fit_regime
 
     pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
-    _check_horizons(cost, pred, args)
+    check_horizons(cost, pred, args)
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)

@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from particlepred.cli.common import _check_entrance, _load_routes, _scenes_for, write_json
+from particlepred.cli.common import _check_entrance, _load_routes, _scenes_for, check_horizons, write_json
 from particlepred.errors import ParticlepredError
 
 
@@ -78,9 +78,7 @@ def cmd_evaluate(args):
         from particlepred.planning.irl import CostModel
 
         cost_model = CostModel.load(args.irl)
-        if cost_model.n_steps != pred.n_future:
-            raise ParticlepredError(f"{args.irl}: the cost plans {cost_model.n_steps * cost_model.dt:g} s, the model "
-                                    f"predicts {pred.n_future * 0.2:g} s; pass the cost fitted for --horizon {horizon:g}")
+        check_horizons(cost_model, pred, args)
     if args.filter and not args.irl:
         raise ParticlepredError("--filter needs the IRL cost: add --irl")
     if args.obs_sigma is not None and not (np.isfinite(args.obs_sigma) and 0 <= args.obs_sigma <= 10):

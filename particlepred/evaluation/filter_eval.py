@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.evaluation.metrics import min_ade_fde, path_heading, rmse_table
+from particlepred.evaluation.metrics import min_ade_fde, rmse_table
+from particlepred.geometry.heading import path_heading
 from particlepred.geometry.footprint import min_gap
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
@@ -157,7 +158,7 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
                 rows["cov"].append(coverage90(r.pred_xy, gt))
                 rows["rho"].append(r.rho_mean)
                 rows["share"].append(r.rational_share)
-                if interacting is None or name == methods[0]:
+                if name == methods[0]:  # the same windows for every method
                     g = min_gap(gt, path_heading(a["pred_xy"][w, H - 1 : H + F], a["pred_psi"][w, H - 1]),
                                 *a["pred_dims"][w], a["ego_xy"][w, H : H + F],
                                 path_heading(a["ego_xy"][w, H - 1 : H + F], a["ego_psi"][w, H - 1]), *a["ego_dims"][w])

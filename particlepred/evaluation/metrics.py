@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.geometry.footprint import overlaps
+from particlepred.geometry.heading import path_heading
 
 
 def step_errors(pred_xy, gt_xy):
@@ -30,19 +31,6 @@ def min_ade_fde(samples_xy, gt_xy, k=6):
     """
     e = np.hypot(*(samples_xy[:, :k] - gt_xy[:, None]).transpose(3, 0, 1, 2))  # (W, k, F)
     return float(e.mean(-1).min(1).mean()), float(e[..., -1].min(1).mean())
-
-
-def path_heading(xy, psi_now):
-    """Heading along trajectories (..., F, 2) from their steps; ``psi_now`` (...) where a step is ~0.
-
-    The first step's direction comes from the displacement from the current position, so the
-    current position must be the trajectory's element 0.
-    """
-    step = np.diff(xy, axis=-2)
-    h = np.arctan2(step[..., 1], step[..., 0])
-    moving = np.hypot(step[..., 0], step[..., 1]) > 0.05
-    h = np.where(moving, h, np.asarray(psi_now)[..., None])
-    return h
 
 
 def collision_rate(pred_xy, pred_psi0, pred_dims, ego_xy, ego_psi0, ego_dims):

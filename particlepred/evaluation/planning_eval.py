@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.evaluation.metrics import path_heading, rmse_table, step_errors
+from particlepred.evaluation.metrics import rmse_table, step_errors
 from particlepred.geometry.footprint import overlaps
+from particlepred.geometry.heading import path_heading
 from particlepred.planning.density import RationalDensity
 from particlepred.planning.features import rollout
 from particlepred.planning.mpc import MPC, path_xy

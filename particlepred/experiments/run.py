@@ -173,7 +173,7 @@ def real_cases(scenes, routeset, predictor, cost_model, r_values=(0.0, 1.0, 2.0)
     """Corner cases from real windows, chosen without the MPC's bounds: every window whose
     recorded futures come within ``gap_m`` (footprint gap) of each other, with the recorded ego
     future as the plan; the CVAE's and the filter's collision rates with that plan per r."""
-    from particlepred.evaluation.metrics import path_heading
+    from particlepred.geometry.heading import path_heading
     from particlepred.geometry.footprint import min_gap
 
     a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future

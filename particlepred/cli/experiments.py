@@ -1,4 +1,5 @@
-"""The ``ratio-sweep``, ``corner-cases`` and ``rho-study`` subcommands of the ``particlepred`` console command."""
+"""The ``ratio-sweep``, ``corner-cases`` and ``rho-study`` subcommands: the paper's experiments
+(:mod:`particlepred.experiments`) from the command line."""
 
 from __future__ import annotations
 
@@ -6,21 +7,19 @@ import os
 
 import numpy as np
 
+from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, write_json
 from particlepred.errors import ParticlepredError
 from particlepred.resources import data_dir, models_dir
 
 
 def _inputs(args):
     """Route set, scene windows, predictor and cost from the common arguments."""
-    from particlepred.cli.common import _load_routes, _scenes_for
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
 
     pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
-    if cost.n_steps != pred.n_future:
-        raise ParticlepredError(f"{args.irl}: the cost plans {cost.n_steps * cost.dt:g} s, {args.model} predicts "
-                                f"{pred.n_future * 0.2:g} s; pass the cost of the model's horizon")
+    check_horizons(cost, pred, args)
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir or str(data_dir()), args.scenario)
     scenes = _scenes_for(select_files(track_dir, args.files), rs, pred.n_future)
@@ -28,7 +27,6 @@ def _inputs(args):
 
 
 def cmd_ratio_sweep(args):
-    from particlepred.cli.common import write_json
     from particlepred.experiments.run import ratio_sweep
     from particlepred.viz import plot_ratio_sweep, save_figure
 
@@ -58,7 +56,6 @@ def cmd_ratio_sweep(args):
 
 
 def cmd_corner_cases(args):
-    from particlepred.cli.common import write_json
     from particlepred.experiments.run import corner_cases
     from particlepred.viz import plot_corner_cases, save_figure
 
@@ -99,7 +96,6 @@ def cmd_corner_cases(args):
 
 def cmd_rho_study(args):
     """The end-of-stream ρ of every pair, as recorded and on streams the learned model generates."""
-    from particlepred.cli.common import write_json
     from particlepred.experiments.streams import rho_study
     from particlepred.smc.filter import PredictionFilter
     from particlepred.viz import plot_rho_study, save_figure
