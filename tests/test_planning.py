@@ -595,13 +595,12 @@ def test_cost_model_refuses_bad_arguments():
         CostModel(NAMES, np.ones(6), np.ones(6), nominal="cv")
 
 
-def test_shipped_cost_files_if_refit():
-    """The one test reading models/irl-ft*/cost.json: skipped until they are in the new format."""
+def test_shipped_cost_files():
+    """The one test reading models/irl-ft*/cost.json: both shipped costs, in the new format."""
     files = sorted(models_dir().glob("irl-ft*/cost.json"))
-    fresh = [f for f in files if json.loads(f.read_text()).get("format") == FORMAT]
-    if not fresh:
-        pytest.skip("no shipped particlepred-irl-2 cost file yet")
-    for f in fresh:
+    assert [f.parent.name for f in files] == ["irl-ft", "irl-ft-3s"]
+    assert all(json.loads(f.read_text()).get("format") == FORMAT for f in files)
+    for f in files:
         cm = CostModel.load(f)
         assert set(cm.names) <= set(ALL_FEATURES) and (cm.theta >= 0).all()
         meta = cm.meta
