@@ -214,7 +214,7 @@ class MPC:
     def _result(self, x, p, fallback, status, it, t0, cost=None):
         u = from_block(x)
         v, s, d = rollout(u, p)
-        xy = _xy(p, s, d)
+        xy = path_xy(p, s, d)
         c = self.cost(u, p) if cost is None else cost
         return MPCResult(u, s, d, v, xy, c, fallback, status, it, time.perf_counter() - t0)
 
@@ -317,19 +317,16 @@ class MPC:
         return cq + ci, gi, positive_part(hi) if np.isfinite(hi).all() else None
 
 
-def _xy(p, s, d):
-    """Cartesian points of (s, d) (..., F) on ``p``'s path, with the kernels' interpolation."""
+def path_xy(p, s, d):
+    """Cartesian points (..., 2) of absolute arc lengths and offsets (...) on ``p``'s path, with the
+    kernels' interpolation (end segments extended, heading included)."""
+    s, d = np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64)
     S, P, TH = p.path_s, p.path_xy, p.path_heading
     i = np.clip(np.searchsorted(S, s) - 1, 0, len(S) - 2)
     q = (s - S[i]) / (S[i + 1] - S[i])
     ang = TH[i] + q * (TH[i + 1] - TH[i])
     n = np.stack([-np.sin(ang), np.cos(ang)], -1)
     return P[i] + q[..., None] * (P[i + 1] - P[i]) + d[..., None] * n
-
-
-def path_xy(p, s, d):
-    """Cartesian points (..., 2) of absolute arc lengths and offsets (...) on ``p``'s path."""
-    return _xy(p, np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64))
 
 
 def scipy_optimum(mpc, p, u0=None):

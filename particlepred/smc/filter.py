@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from particlepred.evaluation.metrics import path_heading
 from particlepred.geometry.footprint import overlaps
+from particlepred.geometry.heading import path_heading
 from particlepred.smc.model import PairModel
 from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
@@ -77,6 +77,8 @@ class PredictionFilter:
     routeset : RouteSet
     n_particles : int
     ratio : RegimePosterior or FixedRatio, optional
+        Anything with ``reset()``, ``predict()``, ``update(log_l_rational, log_l_learned)``, ``share``, ``r``,
+        ``mean``, ``credible_interval()``, ``p_rational_now``, ``marginal`` and ``log_evidence``.
         Default: a :class:`~particlepred.smc.regime.RegimePosterior` with ρ₀ and λ fitted on the
         validation recordings (``models/regime-ft/``).
     resampler : callable
@@ -155,8 +157,7 @@ class PredictionFilter:
         """Forget the stream: the previous optimum and samples, the warm start, the last
         result, and the ρ posterior (back to its prior). :meth:`track` calls it."""
         self._previous, self._last_u, self._stepped, self.last = None, None, None, None
-        if hasattr(self.ratio, "reset"):
-            self.ratio.reset()
+        self.ratio.reset()
 
     def update(self, z, ego_plan=None):
         """filterpy's ``update(z)``: take this time step's observations and step.
@@ -231,8 +232,9 @@ class PredictionFilter:
         H = scenes.n_hist
         one = scenes.take(np.array([w]))
         a1 = one.arrays
-        odd = [k for k in ("pred_xy", "ego_xy", "pred_v", "ego_v", "pred_psi", "ego_psi", "pred_dims", "ego_dims")
-               if not np.isfinite(a1[k][0, :H] if a1[k].ndim > 2 or k.endswith("psi") else a1[k][0]).all()]
+        odd = [k for k in ("pred_xy", "ego_xy", "pred_v", "ego_v", "pred_psi", "ego_psi")
+               if not np.isfinite(a1[k][0, :H]).all()]
+        odd += [k for k in ("pred_dims", "ego_dims") if not np.isfinite(a1[k][0]).all()]
         if odd:  # refused before any state changes: the filter's state stays the last step's
             raise ValueError(f"window {w}: non-finite {', '.join(odd)} in the history; nothing was stepped")
         if bad_plan:
@@ -241,8 +243,7 @@ class PredictionFilter:
         updated, log_l = False, (float("nan"), float("nan"))
         if self._previous is not None and np.isfinite(obs).all():
             log_l = m.score(self._previous, obs, obs_cov)
-            if hasattr(self.ratio, "predict"):
-                self.ratio.predict()
+            self.ratio.predict()
             updated = self.ratio.update(*log_l)
         lap("ratio_update")
         lrn = m.learned(one, plan, self.torch_generator)
@@ -282,6 +283,5 @@ class PredictionFilter:
             float(hits[idx].mean()), float(hits[:n_k].mean()),
             float(self.ratio.log_evidence) if updated else float("nan"), lrn.batch.route_probs[0, 0], self.ratio.mean,
             self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt is not None and opt.fallback),
-            float(getattr(self.ratio, "p_rational_now", self.ratio.mean)), log_l, float(np.mean(idx >= n_k)),
-            self.ratio.marginal.copy() if hasattr(self.ratio, "marginal") else np.array([self.ratio.mean]))
+            float(self.ratio.p_rational_now), log_l, float(np.mean(idx >= n_k)), self.ratio.marginal.copy())
         return self.last

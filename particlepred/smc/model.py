@@ -48,6 +48,7 @@ from particlepred.planning.mpc import MPC
 from particlepred.smc.densities import LearnedDensity, NullDensity
 
 WEIGHTINGS = ("mixture", "paper", "tempered", "copies")
+RATIONALS = ("irl", "null")
 SAFETY_CUTOFF_M = 20.0  # footprints farther apart add < exp(-20) per circle pair to the safety cost
 
 
@@ -55,7 +56,6 @@ def _shifted(u):
     """A previous optimum shifted by one step, its last control repeated (the MPC drops it for
     zero controls when it is infeasible from the new state)."""
     return None if u is None else np.concatenate([u[1:], u[-1:]], 0)
-RATIONALS = ("irl", "null")
 
 
 @dataclass
@@ -115,7 +115,7 @@ class PairModel:
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, keep_tol_m=0.2, min_survivors=20,
                  weighting="mixture", temperature=1.0, rational="irl", null_sigma_m=None, bandwidth_m=0.02,
-                 obs_floor_m=0.005):
+                 obs_floor_m=0.001):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
         if rational not in RATIONALS:
@@ -175,20 +175,20 @@ class PairModel:
         """The rational hypothesis: the MPC optimum on each candidate route (``warm``, route ->
         controls, warm-starts them), its Laplace density, mixed by the route posterior."""
         warm = warm or {}
+        if self.rational_kind == "null":  # the frame route's problem only: it prices the draws
+            from particlepred.kinematics import kf_ca
+
+            (p,), _ = self.cost_model.problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route])
+            a, H = one.arrays, one.n_hist
+            mean = kf_ca(a["pred_xy"][:1, :H], a["pred_v"][:1, 0], self.n_future, self.predictor.kf[0])[0]
+            s, d = self.routeset.paths[route].to_frenet(mean[None])
+            return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
+                            self.mpc.state_costs(s, d, p, terms="safety"), {})
         routes, w = candidate_routes(route_probs)
         if route not in routes:  # the frame's route always takes part (the CVAE's own frame)
             routes, w = np.append(routes, route), np.append(w, 0.0)
         probs, _ = self.cost_model.problems(one, self.routeset, ego_xy=np.repeat(plan[None], len(routes), 0),
                                             windows=np.zeros(len(routes), int), routes=routes)
-        if self.rational_kind == "null":
-            from particlepred.kinematics import kf_ca
-
-            a, H = one.arrays, one.n_hist
-            mean = kf_ca(a["pred_xy"][:1, :H], a["pred_v"][:1, 0], self.n_future, self.predictor.kf[0])[0]
-            p = probs[list(routes).index(route)]
-            s, d = self.routeset.paths[route].to_frenet(mean[None])
-            return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
-                            self.mpc.state_costs(s, d, p, terms="safety"), {})
         dens, opt, p, safety, used = [], None, None, [], {}
         for r, prob, wr in zip(routes, probs, w):
             if r == route:

@@ -26,7 +26,28 @@ from __future__ import annotations
 import numpy as np
 
 
-class RatioPosterior:
+class GridSummary:
+    """Mean, MAP and equal-tailed interval of a grid posterior over ρ: ``self.rho`` (G,) and a
+    ``marginal`` property (G,) are all it needs."""
+
+    @property
+    def mean(self):
+        """Posterior mean of ρ."""
+        return float(np.sum(self.rho * self.marginal))
+
+    @property
+    def map(self):
+        return float(self.rho[np.argmax(self.marginal)])
+
+    def credible_interval(self, mass=0.9):
+        """Equal-tailed interval of the grid posterior."""
+        c = np.cumsum(self.marginal)
+        lo = self.rho[np.searchsorted(c, (1 - mass) / 2)]
+        hi = self.rho[min(np.searchsorted(c, 1 - (1 - mass) / 2), len(c) - 1)]
+        return float(lo), float(hi)
+
+
+class RatioPosterior(GridSummary):
     """Grid posterior over ρ ∈ [0, 1].
 
     Parameters
@@ -85,19 +106,9 @@ class RatioPosterior:
         return True
 
     @property
-    def mean(self):
-        return float(np.sum(self.rho * self.p))
-
-    @property
-    def map(self):
-        return float(self.rho[np.argmax(self.p)])
-
-    def credible_interval(self, mass=0.9):
-        """Equal-tailed interval of the grid posterior."""
-        c = np.cumsum(self.p)
-        lo = self.rho[np.searchsorted(c, (1 - mass) / 2)]
-        hi = self.rho[min(np.searchsorted(c, 1 - (1 - mass) / 2), len(c) - 1)]
-        return float(lo), float(hi)
+    def marginal(self):
+        """p(ρ) on the grid (G,)."""
+        return self.p
 
     @property
     def r(self):
@@ -121,6 +132,18 @@ class FixedRatio:
     @property
     def share(self):
         return self.mean
+
+    @property
+    def p_rational_now(self):
+        return self.mean
+
+    @property
+    def marginal(self):
+        """The fixed ρ as a one-point 'grid'."""
+        return np.array([self.mean])
+
+    def reset(self):
+        """No-op: r is fixed."""
 
     def predict(self):
         """No-op: r is fixed."""

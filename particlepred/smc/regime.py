@@ -30,11 +30,14 @@ import math
 import numpy as np
 from scipy.stats import beta as beta_dist
 
+from particlepred.smc.ratio import GridSummary
+
 MIN_SWITCH_RATE = 0.05  # per second: a driver who changes mode is followed within a few steps
 
 
-class RegimePosterior:
-    """Joint grid posterior over the propensity ρ and the current mode.
+class RegimePosterior(GridSummary):
+    """Joint grid posterior over the propensity ρ and the current mode (``mean``, ``map`` and
+    ``credible_interval`` describe the propensity, from :class:`~particlepred.smc.ratio.GridSummary`).
 
     Parameters
     ----------
@@ -131,22 +134,6 @@ class RegimePosterior:
     def marginal(self):
         """p(ρ) on the grid (G,)."""
         return self.p.sum(-1)
-
-    @property
-    def mean(self):
-        """Posterior mean of the propensity ρ."""
-        return float(np.sum(self.rho * self.marginal))
-
-    @property
-    def map(self):
-        return float(self.rho[np.argmax(self.marginal)])
-
-    def credible_interval(self, mass=0.9):
-        """Equal-tailed interval of the propensity's grid posterior."""
-        c = np.cumsum(self.marginal)
-        lo = self.rho[np.searchsorted(c, (1 - mass) / 2)]
-        hi = self.rho[min(np.searchsorted(c, 1 - (1 - mass) / 2), len(c) - 1)]
-        return float(lo), float(hi)
 
     @property
     def p_rational_now(self):
