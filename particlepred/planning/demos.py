@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.geometry.footprint import circle_radius
+from particlepred.geometry.footprint import circle_centres, circle_radius
 from particlepred.kinematics import KFConfig, kf_ca, kf_state
 from particlepred.planning.features import PlanProblem, controls_from_states
 
@@ -41,7 +41,8 @@ def speed_limit(scenes, quantile=0.85):
 
 def ego_circles(plan, now, psi_now, length):
     """The ego's three circle centres per planned step (F, 3, 2): headings from the plan's own
-    displacements, the current heading while it moves less than 5 cm a step."""
+    displacements; a step of less than 5 cm keeps the last heading (the current one at first),
+    so a plan that comes to a stop keeps the direction it stopped in."""
     full = np.concatenate([np.asarray(now, dtype=np.float64)[None], plan], 0)
     step = np.diff(full, axis=0)
     head = np.empty(len(plan))
@@ -50,8 +51,7 @@ def ego_circles(plan, now, psi_now, length):
         if np.hypot(dx, dy) >= 0.05:
             last = float(np.arctan2(dy, dx))
         head[t] = last
-    u = np.stack([np.cos(head), np.sin(head)], -1)
-    return plan[:, None, :] + (length / 3.0) * OFFSETS[None, :, None] * u[:, None, :]
+    return circle_centres(plan, head, np.full(len(plan), float(length)))
 
 
 def _desired_speed(rule, s_hist, v_kf, dt):
