@@ -20,25 +20,30 @@ def _demos(model, scenes, routeset, stride, ego_xy=None, windows=None):
     return P, U, derivatives(P, U, model.names)
 
 
-def score(model, scenes, routeset, stride=1, derivs=None):
-    """Mean held-out log-likelihood per demonstration of the future positions (s, d) on the
-    driven route, and of the controls, under ``model`` (see :func:`~particlepred.planning.irl.position_loglik`)."""
-    g, hq, hi = derivs if derivs is not None else _demos(model, scenes, routeset, stride)[2]
+def score(model, derivs):
+    """Mean log-likelihood per demonstration of the future positions (s, d) on the driven route,
+    and of the controls, under ``model``, from the demonstrations' derivatives (``_demos``; see
+    :func:`~particlepred.planning.irl.position_loglik`)."""
+    g, hq, hi = derivs
     ll = float(laplace_loglik(model.theta, g, hq, hi, model.scales, model.names))
     return {"positions": position_loglik(ll, model.n_steps, model.dt), "controls": ll, "n": int(g.shape[0])}
 
 
-def references(model, scenes, routeset):
-    """Mean log-likelihood per demonstration of the future positions of every window of
-    ``scenes`` under ``model``, θ = 1 (hand-set) and the shuffled-ego fit's θ (from its meta)."""
-    d = _demos(model, scenes, routeset, 1)[2]
-    out = {"fitted": score(model, scenes, routeset, derivs=d)["positions"],
-           "handset": score(model.with_theta(np.ones(len(model.names))), scenes, routeset, derivs=d)["positions"]}
-    shuf = model.meta.get("theta_shuffled")
-    if isinstance(shuf, dict) and set(shuf) == set(model.names):
-        out["shuffled"] = score(model.with_theta([shuf[k] for k in model.names]), scenes, routeset, derivs=d)["positions"]
-    out["n_demos"] = int(d[0].shape[0])
+def _with_references(model, derivs, theta_shuffled):
+    """The positions' log-likelihood under ``model``, θ = 1 (hand-set) and the shuffled-ego θ."""
+    out = {"fitted": score(model, derivs)["positions"],
+           "handset": score(model.with_theta(np.ones(len(model.names))), derivs)["positions"]}
+    if theta_shuffled is not None:
+        out["shuffled"] = score(model.with_theta(theta_shuffled), derivs)["positions"]
+    out["n_demos"] = int(derivs[0].shape[0])
     return out
+
+
+def references(model, scenes, routeset):
+    """:func:`_with_references` on every window of ``scenes``, the shuffled-ego θ from the model's meta."""
+    shuf = model.meta.get("theta_shuffled")
+    theta_shuf = [shuf[k] for k in model.names] if isinstance(shuf, dict) and set(shuf) == set(model.names) else None
+    return _with_references(model, _demos(model, scenes, routeset, 1)[2], theta_shuf)
 
 
 def fit_irl(train, heldout, routeset, names=DEFAULT_FEATURES, n_steps=5, nominal="kf", kf=KFConfig(q=30.0, r=0.005),
@@ -75,17 +80,17 @@ def fit_irl(train, heldout, routeset, names=DEFAULT_FEATURES, n_steps=5, nominal
     # swapped egos overlap the preds by construction: the collision constraint is left out there
     theta_shuf, _ = fit_theta(gs, hqs, his, model.scales, model.names,
                               fixed={"collision": 0.0} if "collision" in names else None)
-    held = score(model, heldout, routeset, derivs=dh)
+    held = _with_references(model, dh, theta_shuf)
     model.meta = {
         "train_loglik_controls": ll_train,
-        "heldout_loglik": held["positions"],
-        "heldout_loglik_handset": score(model.with_theta(np.ones(len(names))), heldout, routeset, derivs=dh)["positions"],
-        "heldout_loglik_shuffled": score(model.with_theta(theta_shuf), heldout, routeset, derivs=dh)["positions"],
+        "heldout_loglik": held["fitted"],
+        "heldout_loglik_handset": held["handset"],
+        "heldout_loglik_shuffled": held["shuffled"],
         "loglik_of": "future positions (s, d) on the driven route, per demonstration",
         "theta_shuffled": {k: float(v) for k, v in zip(names, theta_shuf)},
         "interaction_fixed_from": None if interaction_weight is None else f"w = {float(interaction_weight):.6g} per step",
         "collision_weight_fixed": COLLISION_WEIGHT if "collision" in names else None,
         "n_train_demos": len(P),
-        "n_heldout_demos": held["n"],
+        "n_heldout_demos": held["n_demos"],
     }
     return model
