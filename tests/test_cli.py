@@ -103,12 +103,27 @@ def test_evaluate_json_contract(tmp_path):
     assert rc == 0 and (tmp_path / "f.png").exists()
     r = json.loads(js.read_text())
     assert r["horizon_s"] == 1.0 and r["n_windows"] == 249
-    assert set(r["methods"]) == {"cvae", "cv", "kf_ca"}
-    for m in r["methods"].values():
-        assert set(m) == {"rmse", "rmse_std", "min_ade", "min_fde", "collision_rate"}
+    # the shipped model is calibrated, so the calibrated KF-CA Gaussian is scored beside it
+    assert set(r["methods"]) == {"cvae", "cv", "kf_ca", "kf_ca_gauss"}
+    base = {"rmse", "rmse_std", "min_ade", "min_fde", "collision_rate"}
+    for name in ("cvae", "cv", "kf_ca"):
+        m = r["methods"][name]
+        assert set(m) == base | ({"worse_than_prior_rate", "worse_than_prior_threshold_m", "coverage90", "energy_score",
+                                  "coverage90_by_situation"} if name == "cvae" else set())
         for key in ("rmse", "rmse_std"):
             assert set(m[key]) == {"ego", "pred"} and all(len(v) == 5 for v in m[key].values())
         assert set(m["min_ade"]) == {"ego", "pred"} and 0.0 <= m["collision_rate"] <= 1.0
+    cv, kg = r["methods"]["cvae"], r["methods"]["kf_ca_gauss"]
+    assert cv["worse_than_prior_threshold_m"] == 0.5
+    for role in ("ego", "pred"):
+        assert 0.0 <= cv["worse_than_prior_rate"][role] <= 1.0
+        for m in (cv, kg):
+            assert len(m["coverage90"][role]) == 5 and all(0.0 <= c <= 1.0 for c in m["coverage90"][role])
+            assert len(m["energy_score"][role]) == 5 and all(e > 0 for e in m["energy_score"][role])
+        # the energy score grows with the horizon for both (a proper score of a growing error)
+        assert cv["energy_score"][role][-1] > cv["energy_score"][role][0]
+        n = sum(v["n_windows"] for v in cv["coverage90_by_situation"][role].values())
+        assert n == r["n_windows"]
     # a point method's minADE is the ADE of its single prediction: CV's is worse than the KF's,
     # and an average error never exceeds the RMSE at the last step of a growing error
     assert r["methods"]["cv"]["min_ade"]["pred"] > r["methods"]["kf_ca"]["min_ade"]["pred"]

@@ -142,3 +142,50 @@ def test_inference_never_reads_the_future(embedded, ft_routes):
     a = pred.sample(pred.batch(sub, ft_routes, "posterior"), ft_routes, 5, torch.Generator().manual_seed(0))
     b = pred.sample(pred.batch(scrambled, ft_routes, "posterior"), ft_routes, 5, torch.Generator().manual_seed(0))
     np.testing.assert_array_equal(a["xy"], b["xy"])
+
+
+def test_calibration_scales_the_spread_about_the_mean_and_round_trips(tiny, tmp_path, embedded, ft_routes):
+    """fit_calibration on windows the tiny model never fitted: afterwards its 90 % regions hold
+    90 % of those windows' futures (the fit's own definition, so within sampling noise of the
+    quantile), the mean is unchanged, and the file round-trips through save/load."""
+    from particlepred.learning.calibration import Calibration, fit_calibration
+    from particlepred.stats import CHI2_2_90, mahalanobis2
+
+    pred, _ = tiny
+    _, va = embedded
+    cal = fit_calibration(pred, va, ft_routes, n_samples=60, seed=1)
+    assert cal.scale.shape == (2, pred.n_future) and (cal.scale > 0).all() and (cal.kf_sigma > 0).all()
+    b = pred.batch(va, ft_routes, "posterior", targets=False)
+    raw = pred.sample(b, ft_routes, 60, torch.Generator().manual_seed(1), calibrated=False)
+    pred.calibration = cal
+    try:
+        out = pred.sample(b, ft_routes, 60, torch.Generator().manual_seed(1))
+    finally:
+        pred.calibration = None
+    np.testing.assert_allclose(out["sd"].mean(1), raw["sd"].mean(1), atol=1e-9)
+    H, F = va.n_hist, pred.n_future
+    for j, role in enumerate(("pred", "ego")):
+        cov = (mahalanobis2(out["xy"][:, :, j], va.arrays[f"{role}_xy"][:, H : H + F]) <= CHI2_2_90).mean(0)
+        assert np.all(np.abs(cov - 0.9) < 0.03), (role, cov)
+    pred.save(tmp_path / "m")
+    cal.save(tmp_path / "m")
+    back = CVAEPredictor.load(tmp_path / "m")
+    np.testing.assert_array_equal(back.calibration.scale, cal.scale)
+    assert Calibration.load(tmp_path, pred.n_future) is None  # a folder without one
+
+
+@pytest.mark.parametrize("text, match", [("{ truncated", "corrupt calibration"),
+                                         ('{"format": "other"}', "corrupt calibration"),
+                                         ("SCALE", "scale must hold")])
+def test_a_corrupt_calibration_is_one_line(tiny, tmp_path, text, match):
+    from particlepred.learning.calibration import Calibration
+
+    pred, _ = tiny
+    F = pred.n_future
+    if text == "SCALE":  # well formed, but a negative factor
+        text = json.dumps({"format": "particlepred-calibration-1", "scale": {"pred": [-1.0] * F, "ego": [1.0] * F},
+                           "kf_sigma": {"pred": [0.1] * F, "ego": [0.1] * F}})
+    (tmp_path / "calibration.json").write_text(text)
+    with pytest.raises(DataError, match=match) as exc:
+        Calibration.load(tmp_path, F)
+    assert "\n" not in str(exc.value)

@@ -355,10 +355,33 @@ def test_fit_regime_recovers_the_switching_rate_and_the_propensity():
             llr = (2.0 if m else -2.0) + rng.normal(0, 1.0)
             seq.append((llr, 0.0))
         streams.append(np.array(seq))
-    rho0, lam, table = fit_regime(streams, rho0_grid=np.array([0.1, 0.3, 0.5, 0.7]),
-                                  rate_grid=np.array([0.2, 1.0, 5.0]), concentration=20.0)
-    assert lam == 1.0 and rho0 == 0.3
-    assert table[(0.3, 1.0)] > table[(0.7, 1.0)] and table[(0.3, 1.0)] > table[(0.3, 5.0)]
+    rho0, lam, conc, table = fit_regime(streams, rho0_grid=np.array([0.1, 0.3, 0.5, 0.7]),
+                                        rate_grid=np.array([0.2, 1.0, 5.0]), concentrations=(20.0,))
+    assert lam == 1.0 and rho0 == 0.3 and conc == 20.0
+    assert table[(0.3, 1.0, 20.0)] > table[(0.7, 1.0, 20.0)] and table[(0.3, 1.0, 20.0)] > table[(0.3, 5.0, 20.0)]
+
+
+@pytest.mark.parametrize("true_conc", [0.5, 20.0])
+def test_fit_regime_tells_a_split_population_from_a_homogeneous_one(true_conc):
+    """Drivers whose propensity is drawn from Beta with mean 0.3 and a + b = 0.5 (each driver
+    mostly one kind: U-shaped) or a + b = 20 (all alike): the fitted concentration is the true one."""
+    from particlepred.smc.regime import fit_regime
+
+    rng = np.random.default_rng(1)
+    eps = 1 - np.exp(-1.0 * 0.2)
+    streams = []
+    for _ in range(150):
+        rho = rng.beta(0.3 * true_conc, 0.7 * true_conc)
+        m = rng.random() < rho
+        seq = []
+        for _ in range(40):
+            if rng.random() < eps:
+                m = rng.random() < rho
+            seq.append(((2.0 if m else -2.0) + rng.normal(0, 1.0), 0.0))
+        streams.append(np.array(seq))
+    _, _, conc, _ = fit_regime(streams, rho0_grid=np.array([0.3]), rate_grid=np.array([1.0]),
+                               concentrations=(0.5, 20.0))
+    assert conc == true_conc
 
 
 @pytest.mark.parametrize("r", [0.25, 1.0, 4.0])

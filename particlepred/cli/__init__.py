@@ -13,7 +13,7 @@ import sys
 from particlepred.cli.common import _data_args, _int_at_least
 from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
 from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
-from particlepred.cli.models import cmd_evaluate, cmd_fit_irl, cmd_train
+from particlepred.cli.models import cmd_calibrate, cmd_evaluate, cmd_fit_irl, cmd_train
 from particlepred.errors import ParticlepredError
 
 
@@ -52,6 +52,14 @@ def build_parser():
                    help="also train on the windows as a KF tracker on positions with up to this noise (m) delivers them")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("calibrate", help="fit the CVAE's spread on validation recordings (writes calibration.json)")
+    _data_args(p, files_required=True)
+    p.add_argument("--model", required=True, help="CVAE model folder")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--n-samples", type=_int_at_least(10), default=100)
+    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("fit-irl", help="fit the IRL cost (Laplace max-ent IRL) on the pred vehicles")
     _data_args(p, files_required=True)
@@ -112,6 +120,8 @@ def build_parser():
     p.add_argument("--rho0", type=float, default=None, help="prior mean of rho, in (0, 1) (default: fitted)")
     p.add_argument("--switch-rate", type=float, default=None,
                    help="mode switches per second, >= 0.05 (default: fitted)")
+    p.add_argument("--concentration", type=float, default=None,
+                   help="a + b of the Beta prior on rho, in [0.1, 1000]; 2 with --rho0 0.5 is uniform (default: fitted)")
     p.add_argument("--weighting", choices=["mixture", "paper", "tempered", "copies"], default="mixture",
                    help="particle weights (default: target over proposal of the stated mixture)")
     p.add_argument("--pred-follows", choices=["recorded", "rational", "learned", "switch"], default="recorded",

@@ -9,7 +9,7 @@ from particlepred.errors import ParticlepredError
 
 
 def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, quiet=False, forgetting=0.0,
-                 rho0=None, switch_rate=None, follows="recorded", switch_every=10, **filter_kw):
+                 rho0=None, switch_rate=None, follows="recorded", switch_every=10, concentration=None, **filter_kw):
     """Run the filter along one pair of ``scenes`` (default: the longest stream); ``filter_kw``
     go to :class:`~particlepred.smc.filter.PredictionFilter`. With ``follows`` other than
     ``"recorded"`` the pred's observed positions after the first window are drawn from the named
@@ -31,6 +31,7 @@ def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, qu
     ws = scenes.pair_windows(chosen)
     d = pretrained_settings(pred.n_future, filter_kw.get("rational", "irl"))
     ratio = RegimePosterior(d["rho0"] if rho0 is None else rho0, d["switch_rate"] if switch_rate is None else switch_rate,
+                            concentration=d["concentration"] if concentration is None else concentration,
                             forgetting=forgetting)
     f = PredictionFilter(pred, cost, rs, n_particles=n_particles, seed=seed, ratio=ratio, **filter_kw)
     results, who = stream_pair(f, scenes, ws, follows, switch_every, np.random.default_rng(seed + 1))
@@ -50,7 +51,8 @@ def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, qu
                   f"collision {r.collision_rate:.3f}" + (f"  follows {h}" if h else ""))
     posts = [r.rho_posterior for r in results]
     out = {"file": scenes.meta["files"][int(chosen[0])], "ego_id": int(chosen[1]), "pred_id": int(chosen[2]),
-           "rho0": ratio.rho0, "switch_rate": ratio.switch_rate, "pred_follows": follows, "steps": steps}
+           "rho0": ratio.rho0, "switch_rate": ratio.switch_rate, "concentration": ratio.concentration,
+           "pred_follows": follows, "steps": steps}
     return out, posts
 
 
@@ -84,8 +86,11 @@ def cmd_stream(args):
         raise ParticlepredError(f"--rho0 must be in (0, 1), got {args.rho0}")
     if args.switch_rate is not None and not (np.isfinite(args.switch_rate) and MIN_SWITCH_RATE <= args.switch_rate <= 100):
         raise ParticlepredError(f"--switch-rate must be in [{MIN_SWITCH_RATE}, 100] per second, got {args.switch_rate}")
+    if args.concentration is not None and not (np.isfinite(args.concentration) and 0.1 <= args.concentration <= 1000):
+        raise ParticlepredError(f"--concentration must be in [0.1, 1000], got {args.concentration}")
     out, posts = _stream_pair(scenes, rs, pred, cost, pair, args.n_particles, args.seed, forgetting=args.forgetting,
-                              rho0=args.rho0, switch_rate=args.switch_rate, follows=args.pred_follows,
+                              rho0=args.rho0, switch_rate=args.switch_rate, concentration=args.concentration,
+                              follows=args.pred_follows,
                               switch_every=args.switch_every, obs_sigma_m=args.obs_sigma, weighting=args.weighting)
     out.update(scenario=args.scenario, forgetting=args.forgetting, obs_sigma_m=args.obs_sigma, weighting=args.weighting)
     if args.json:
@@ -93,6 +98,9 @@ def cmd_stream(args):
     if args.figure:
         save_figure(plot_rho_history(out["steps"], posteriors=posts,
                                      title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}"), args.figure)
+
+
+CONCENTRATIONS = (0.5, 1.0, 2.0, 5.0, 20.0)  # the Beta prior's a + b, fitted with rho0 and the rate
 
 
 def cmd_fit_regime(args):
@@ -108,6 +116,7 @@ def cmd_fit_regime(args):
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
     from particlepred.smc.densities import calibrate_null_sigma
+    from particlepred.planning.density import fit_scale
     from particlepred.smc.regime import fit_regime
 
     pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
@@ -120,25 +129,28 @@ def cmd_fit_regime(args):
         raise ParticlepredError("no interacting pairs in the selected recordings")
     a, H, F = sc.arrays, sc.n_hist, pred.n_future
     sigma = calibrate_null_sigma(kf_ca(a["pred_xy"][:, :H], a["pred_v"][:, 0], F, pred.kf[0]), a["pred_xy"][:, H : H + F])
+    scale = fit_scale(cost, sc, rs)  # the rational density's spread, calibrated like the null's
     grid = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05)
     # INTERACTION's positions are smoothed: 1 mm of observation noise, added to any tracker's own
     kw = dict(n_particles=args.n_particles, seed=args.seed, pair_stride=args.pair_stride, null_sigma_m=sigma,
-              obs_sigma_m=0.001)
+              obs_sigma_m=0.001, rational_scale=scale)
     bw = evaluate_filter(pred, cost, sc, rs, methods=("filter",), bandwidths=grid, **kw)["log_l_learned_by_bandwidth"]
     h = float(max(bw, key=bw.get))
     ev = evaluate_filter(pred, cost, sc, rs, methods=("filter", "filter_null_rational"), bandwidth_m=h, **kw)
     out = {"format": "particlepred-regime-1", "horizon_s": round(F * 0.2, 6), "bandwidth_m": h,
-           "obs_floor_m": 0.001, "null_sigma_m": sigma.tolist(), "bandwidth_loglik": bw}
+           "obs_floor_m": 0.001, "null_sigma_m": sigma.tolist(), "rational_scale": scale.tolist(),
+           "bandwidth_loglik": bw}
     for name, key in (("irl", "filter"), ("null", "filter_null_rational")):
         streams = [np.array(s).reshape(-1, 2) for s in ev["log_l"][key] if len(s)]
-        rho0, lam, table = fit_regime(streams)
-        out[name] = {"rho0": rho0, "switch_rate": lam, "log_evidence_total": table[(rho0, lam)],
-                     "n_steps": int(sum(len(s) for s in streams))}
+        rho0, lam, conc, table = fit_regime(streams, concentrations=CONCENTRATIONS)
+        out[name] = {"rho0": rho0, "switch_rate": lam, "concentration": conc,
+                     "log_evidence_total": table[(rho0, lam, conc)], "n_steps": int(sum(len(s) for s in streams))}
     out.update(scenario=args.scenario, files=[os.path.basename(f)[:-4] for f in files], model=str(args.model),
                irl_cost=str(args.irl), command="particlepred " + " ".join(args.argv))
     with atomic_path(args.out) as tmp:
         with open(tmp, "w") as fh:
             json.dump(out, fh, indent=2)
             fh.write("\n")
-    print(f"bandwidth {h} m; irl: rho0 {out['irl']['rho0']:.2f}, switch rate {out['irl']['switch_rate']:g}/s; "
-          f"null: rho0 {out['null']['rho0']:.2f}, switch rate {out['null']['switch_rate']:g}/s -> {args.out}")
+    print(f"bandwidth {h} m; irl: rho0 {out['irl']['rho0']:.2f}, switch rate {out['irl']['switch_rate']:g}/s, "
+          f"concentration {out['irl']['concentration']:g}; null: rho0 {out['null']['rho0']:.2f}, switch rate "
+          f"{out['null']['switch_rate']:g}/s, concentration {out['null']['concentration']:g} -> {args.out}")

@@ -60,6 +60,31 @@ def cmd_train(args):
           f"{tr.n_windows} train / {va.n_windows} val windows -> {args.out}")
 
 
+def cmd_calibrate(args):
+    """Fit the model's spread on validation recordings and write ``calibration.json`` into its folder."""
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.calibration import fit_calibration
+    from particlepred.learning.predictor import CVAEPredictor
+
+    pred = CVAEPredictor.load(args.model)
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    files = select_files(track_dir, args.files)
+    train = set(pred.meta.get("train_files", []))
+    used = [os.path.basename(f)[:-4] for f in files if os.path.basename(f)[:-4] in train]
+    if used:
+        raise ParticlepredError(f"--files: {', '.join(used)} trained {args.model}; calibrate on recordings it never fitted")
+    scenes = _scenes_for(files, rs, pred.n_future)
+    if scenes.n_windows == 0:
+        raise ParticlepredError("no interacting pairs in the selected recordings")
+    cal = fit_calibration(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
+    cal.meta.update(scenario=args.scenario, command="particlepred " + " ".join(args.argv))
+    cal.save(args.model)
+    fmt = lambda v: " ".join(f"{x:.2f}" for x in v)  # noqa: E731
+    print(f"spread factors pred {fmt(cal.scale[0])}, ego {fmt(cal.scale[1])} on {scenes.n_windows} windows "
+          f"-> {os.path.join(str(args.model), 'calibration.json')}")
+
+
 def cmd_evaluate(args):
     from particlepred.evaluation.evaluate import entrance_mask, evaluate
     from particlepred.io import scenario_paths, select_files
@@ -107,7 +132,10 @@ def cmd_evaluate(args):
         from particlepred.viz import plot_cost_check
 
         # the pred's path is the route posterior's choice, as for the CVAE
-        planning = evaluate_mpc(cost_model, scenes, rs, routes=samples["routes"][:, 0], examples=3)
+        from particlepred.smc.regime import pretrained_settings
+
+        planning = evaluate_mpc(cost_model, scenes, rs, routes=samples["routes"][:, 0], examples=3,
+                                scale=pretrained_settings(pred.n_future).get("rational_scale"))
         result["methods"]["mpc"] = planning["method"]
         result["cost_check"] = planning["cost_check"]
         result["rational_density"] = planning["density"]

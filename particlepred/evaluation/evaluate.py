@@ -7,7 +7,8 @@ import torch
 
 from particlepred.errors import DataError
 from particlepred.evaluation.baselines import constant_velocity, kf_ca
-from particlepred.evaluation.metrics import collision_rate, min_ade_fde, rmse_table
+from particlepred.evaluation.metrics import (collision_rate, coverage90, energy_score_steps, min_ade_fde,
+                                            rmse_table)
 from particlepred.learning.features import ROLES
 
 
@@ -31,6 +32,27 @@ def _method(pred, ego, gt, now, psi0, dims, samples=False):
             for r, s in (("pred", pred), ("ego", ego))}
     out["collision_rate"] = collision_rate(full["pred"], psi0["pred"], dims["pred"], full["ego"], psi0["ego"], dims["ego"])
     return out
+
+
+WORSE_THAN_PRIOR_M = {5: 0.5, 15: 2.0}  # per horizon (steps): how much worse than KF-CA counts as a tail
+ES_SAMPLES = 100  # trajectories per window in the energy score
+
+
+def _probabilistic(samples, gt, rng):
+    """coverage90 and the energy score per step (F,) of sample sets (W, N, F, 2)."""
+    cov = coverage90(samples, gt).mean(0)
+    es = np.mean([energy_score_steps(s, g, rng, ES_SAMPLES) for s, g in zip(samples, gt)], axis=0)
+    return cov.tolist(), es.tolist()
+
+
+def situations(batch):
+    """Each window's situation in the pair frame, by the vehicles' arc length s relative to
+    the cross point: the ego on its entry (s < -5 m), at the cross point (|s| <= 5 m) or past
+    it; the pred before the cross point or past it (the frame does not say whether a pred
+    past it stays on the ring or leaves)."""
+    s_pred, s_ego = batch.s_now[:, 0], batch.s_now[:, 1]
+    return {"ego_entry": s_ego < -5.0, "ego_cross_point": np.abs(s_ego) <= 5.0, "ego_past": s_ego > 5.0,
+            "pred_before_cross_point": s_pred < 0.0, "pred_past_cross_point": s_pred >= 0.0}
 
 
 def evaluate(predictor, scenes, routeset, n_samples=100, seed=0):
@@ -62,5 +84,34 @@ def evaluate(predictor, scenes, routeset, n_samples=100, seed=0):
     methods["cv"] = _method(cv["pred"], cv["ego"], gt, now, psi0, dims)
     kf = {r: kf_ca(a[f"{r}_xy"][:, :H], a[f"{r}_v"][:, 0], F, predictor.kf[j])[:, None] for j, r in enumerate(ROLES)}
     methods["kf_ca"] = _method(kf["pred"], kf["ego"], gt, now, psi0, dims)
+    _probabilistic_scores(methods, predictor, batch, out, kf, gt, seed)
     result = {"n_windows": int(scenes.n_windows), "horizon_s": round(F * 0.2, 6), "methods": methods}
     return result, out
+
+
+def _probabilistic_scores(methods, predictor, batch, out, kf, gt, seed):
+    """The CVAE's tails against its prior, its calibration and a proper score, beside a KF-CA
+    Gaussian of calibrated spread (``kf_ca_gauss``; only with a calibrated model, whose
+    calibration holds the spread)."""
+    F = predictor.n_future
+    rng = np.random.default_rng(seed)
+    cv, sit = methods["cvae"], situations(batch)
+    cv["worse_than_prior_rate"], cv["coverage90"], cv["energy_score"], cv["coverage90_by_situation"] = {}, {}, {}, {}
+    thr = WORSE_THAN_PRIOR_M.get(F, 0.1 * F)
+    cal = predictor.calibration
+    gauss = {"coverage90": {}, "energy_score": {}} if cal is not None else None
+    for j, role in enumerate(ROLES):
+        smp = out["xy"][:, :, j]
+        e_c = np.hypot(*(smp.mean(1)[:, -1] - gt[role][:, -1]).T)
+        e_k = np.hypot(*(kf[role][:, 0, -1] - gt[role][:, -1]).T)
+        cv["worse_than_prior_rate"][role] = float(np.mean(e_c - e_k > thr))
+        cv["coverage90"][role], cv["energy_score"][role] = _probabilistic(smp, gt[role], rng)
+        inside = coverage90(smp, gt[role])
+        cv["coverage90_by_situation"][role] = {k: {"n_windows": int(m.sum()), "coverage90": inside[m].mean(0).tolist()}
+                                               for k, m in sit.items() if k.startswith(role) and m.any()}
+        if gauss is not None:
+            draws = kf[role][:, 0][:, None] + rng.standard_normal((len(smp), ES_SAMPLES, F, 2)) * cal.kf_sigma[j][None, None, :, None]
+            gauss["coverage90"][role], gauss["energy_score"][role] = _probabilistic(draws, gt[role], rng)
+    cv["worse_than_prior_threshold_m"] = thr
+    if gauss is not None:
+        methods["kf_ca_gauss"] = gauss

@@ -13,8 +13,10 @@ Scored on the pred against its recorded future: RMSE of the resampled set's mean
 expected ADE, minADE / minFDE over 6 particles drawn from it, the collision rate against the
 plan, ``log_evidence_per_step`` (the mean log predictive density of each new observation under
 the method's own predictive distribution: the regime mixture, or the learned density alone),
-and over the whole horizon the energy score of the set and the coverage of its 90 % region per
-step (the sample-covariance ellipse of the set's positions at that step). Every metric is also
+and over the whole horizon the energy score of the set, the coverage of its 90 % region per
+step (the sample-covariance ellipse of the set's positions at that step) and the negative log
+predictive density of the recorded future per step (``horizon_nll``, under a kernel density of
+the set, :func:`horizon_nll`). Every metric is also
 given on the ``interacting`` windows: a recorded footprint gap under 3 m within the horizon,
 or a learned sample colliding with the plan.
 """
@@ -23,14 +25,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.evaluation.metrics import min_ade_fde, rmse_table
+from particlepred.evaluation.metrics import coverage90, energy_score, min_ade_fde, rmse_table
 from particlepred.geometry.heading import path_heading
 from particlepred.geometry.footprint import min_gap
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
 
 METHODS = ("filter", "filter_learned_only", "filter_null_rational")
-CHI2_2_90 = 4.605170185988091
 
 
 def pair_seed(seed, key):
@@ -38,23 +39,31 @@ def pair_seed(seed, key):
     return int(np.random.SeedSequence([int(seed)] + [int(k) for k in key]).generate_state(1)[0])
 
 
-def energy_score(samples, truth, rng, m=200):
-    """Energy score of trajectories (N, F, 2) against the truth (F, 2), on ``m`` of them."""
-    x = samples[rng.choice(len(samples), min(m, len(samples)), replace=False)].reshape(-1, truth.size)
-    y = truth.reshape(-1)
-    k = len(x)
-    a = np.linalg.norm(x - y, axis=1).mean()
-    b = np.linalg.norm(x[:, None] - x[None], axis=-1).sum() / max(k * (k - 1), 1)  # the unbiased pair term
-    return float(a - 0.5 * b)
+def horizon_nll(samples, truth, floor_m=0.01):
+    """Negative log predictive density of the truth (F, 2) per step (F,), under a Gaussian
+    kernel density of the set's positions (N, F, 2) at that step.
 
+    The kernel's covariance follows Scott's rule in two dimensions, the set's covariance times
+    n^(-1/3), with n the number of distinct particles (resampling copies them), plus
+    ``floor_m``² so that a set collapsed on one point still has a density.
 
-def coverage90(samples, truth):
-    """Per step, whether the truth lies in the set's 90 % sample-covariance ellipse (F,)."""
-    out = np.zeros(truth.shape[0], bool)
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> x = rng.standard_normal((2000, 1, 2))
+    >>> bool(abs(horizon_nll(x, np.zeros((1, 2)))[0] - np.log(2 * np.pi)) < 0.2)  # N(0, I) at 0, widened by the kernel
+    True
+    """
+    out = np.zeros(truth.shape[0])
     for t in range(truth.shape[0]):
-        c = np.cov(samples[:, t].T) + 1e-8 * np.eye(2)
-        r = truth[t] - samples[:, t].mean(0)
-        out[t] = r @ np.linalg.solve(c, r) <= CHI2_2_90
+        pts = samples[:, t]
+        n = len(np.unique(pts, axis=0))
+        S = np.cov(pts.T) * n ** (-1.0 / 3.0) + floor_m**2 * np.eye(2)
+        r = truth[t] - pts
+        m = np.einsum("ki,ij,kj->k", r, np.linalg.inv(S), r)
+        lo = m.min()
+        out[t] = -(np.log(np.mean(np.exp(-0.5 * (m - lo)))) - 0.5 * lo - np.log(2 * np.pi)
+                   - 0.5 * np.log(np.linalg.det(S)))
     return out
 
 
@@ -70,6 +79,7 @@ def _summary(rows, idx):
             "collision_rate": float(np.mean(pick("coll"))),
             "log_evidence_per_step": float(np.mean(ev)) if ev else None, "n_evidence_steps": len(ev),
             "energy_score": float(np.mean(pick("es"))), "coverage90": np.mean(pick("cov"), axis=0).tolist(),
+            "horizon_nll": np.mean(pick("nll"), axis=0).tolist(), "horizon_nll_mean": float(np.mean(pick("nll"))),
             "rho_mean": float(np.mean(pick("rho"))), "rational_share": float(np.mean(pick("share")))}
 
 
@@ -116,7 +126,7 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
     out, per_pair, log_l, by_bw = {}, {}, {}, {float(h): [] for h in bandwidths}
     interacting = None
     for name in methods:
-        rows = {k: [] for k in ("mean", "gt", "six", "eade", "coll", "evidence", "es", "cov", "rho", "share")}
+        rows = {k: [] for k in ("mean", "gt", "six", "eade", "coll", "evidence", "es", "cov", "nll", "rho", "share")}
         inter, per_pair[name], log_l[name] = [], {}, []
         for pk in pairs:
             ws = scenes.pair_windows(pk)
@@ -156,6 +166,7 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
                 rows["evidence"].append(ev)
                 rows["es"].append(energy_score(r.pred_xy, gt, rng))
                 rows["cov"].append(coverage90(r.pred_xy, gt))
+                rows["nll"].append(horizon_nll(r.pred_xy, gt))
                 rows["rho"].append(r.rho_mean)
                 rows["share"].append(r.rational_share)
                 if name == methods[0]:  # the same windows for every method

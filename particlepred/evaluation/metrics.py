@@ -1,4 +1,5 @@
-"""Trajectory metrics: per-step RMSE, minADE/minFDE over K samples, footprint collision rate."""
+"""Trajectory metrics: per-step RMSE, minADE/minFDE over K samples, footprint collision rate,
+and the probabilistic ones: the coverage of a sample set's 90 % region and the energy score."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import numpy as np
 
 from particlepred.geometry.footprint import overlaps
 from particlepred.geometry.heading import path_heading
+from particlepred.stats import CHI2_2_90, mahalanobis2
 
 
 def step_errors(pred_xy, gt_xy):
@@ -51,3 +53,38 @@ def collision_rate(pred_xy, pred_psi0, pred_dims, ego_xy, ego_psi0, ego_dims):
         ego_xy[..., 1:, :], he, ego_dims[:, None, 0], ego_dims[:, None, 1],
     )
     return float(hit.mean())
+
+
+def coverage90(samples, truth):
+    """Per step, whether the truth lies in the set's 90 % region: the sample-covariance ellipse
+    of the set's positions at that step (the Gaussian 90 % region of its first two moments).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> s = rng.standard_normal((4000, 500, 1, 2))
+    >>> t = rng.standard_normal((4000, 1, 2))
+    >>> round(float(coverage90(s, t).mean()), 2)
+    0.9
+    """
+    return mahalanobis2(samples, truth) <= CHI2_2_90
+
+
+def energy_score(samples, truth, rng, m=200):
+    """Energy score of trajectories (N, F, 2) against the truth (F, 2), on ``m`` of them (the
+    whole trajectory as one vector; lower is better)."""
+    x = samples[rng.choice(len(samples), min(m, len(samples)), replace=False)].reshape(-1, truth.size)
+    return _energy(x, truth.reshape(-1))
+
+
+def energy_score_steps(samples, truth, rng, m=200):
+    """Energy score per step (F,) of positions (N, F, 2) against the truth (F, 2)."""
+    x = samples[rng.choice(len(samples), min(m, len(samples)), replace=False)]
+    return np.array([_energy(x[:, t], truth[t]) for t in range(truth.shape[0])])
+
+
+def _energy(x, y):
+    k = len(x)
+    a = np.linalg.norm(x - y, axis=1).mean()
+    b = np.linalg.norm(x[:, None] - x[None], axis=-1).sum() / max(k * (k - 1), 1)  # the unbiased pair term
+    return float(a - 0.5 * b)

@@ -36,7 +36,7 @@ def _collides(xy, now, psi0, dims, ego_xy, ego_now, ego_psi0, ego_dims):
     return bool(overlaps(xy, h, dims[0], dims[1], ego_xy, he, ego_dims[0], ego_dims[1]))
 
 
-def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
+def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0, scale=None):
     """MPC point prediction and cost check on every window of ``scenes``.
 
     Parameters
@@ -45,6 +45,9 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
         The pred route per window (default: the driven one; pass the posterior's choice).
     examples : int
         Keep this many windows' trajectories for a figure.
+    scale : array (F, 2), optional
+        The rational density's calibration (``models/regime-ft/``): its coverage is reported
+        too, as ``coverage50_calibrated`` / ``coverage90_calibrated``.
 
     Returns
     -------
@@ -60,6 +63,7 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
     P, U = cost_model.problems(scenes, routeset, routes=routes)
     opt_xy, times, coll, le, fallbacks = [], [], [], [], 0
     inside = {q: np.zeros((len(P), F), bool) for q in CHI2_2}
+    inside_cal = {q: np.zeros((len(P), F), bool) for q in CHI2_2}
     clipped = []
     rng = np.random.default_rng(0)
     t = cost_model.dt * np.arange(1, F + 1)
@@ -78,8 +82,11 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
         _, s_gt, d_gt = rollout(u_gt, p)  # the recorded future on the route used
         res = np.stack([s_gt, d_gt], -1) - dens.mean_sd
         m2 = np.einsum("ti,tij,tj->t", res, np.linalg.inv(dens.cov_sd), res)
+        cal = dens if scale is None else dens.scaled(scale)
+        m2c = np.einsum("ti,tij,tj->t", res, np.linalg.inv(cal.cov_sd), res)
         for q, c in CHI2_2.items():
             inside[q][w] = m2 <= c
+            inside_cal[q][w] = m2c <= c
         c_gt = mpc.true_cost(u_gt, p)
         le.append(r.cost <= c_gt + 1e-9)
         # the family: constant absolute acceleration and lateral speed from the current state
@@ -118,6 +125,8 @@ def evaluate_mpc(cost_model, scenes, routeset, routes=None, examples=0):
         "density": {
             "coverage50": inside[0.5].mean(0).tolist(),
             "coverage90": inside[0.9].mean(0).tolist(),
+            **({"coverage50_calibrated": inside_cal[0.5].mean(0).tolist(),
+                "coverage90_calibrated": inside_cal[0.9].mean(0).tolist()} if scale is not None else {}),
             "clipped_share": float(np.mean(clipped)),
             "region": "ellipses of the Gaussian in (s, d) on the route used, per step",
         },

@@ -26,6 +26,25 @@ def _rmse_rows(result):
     return rows
 
 
+def _probabilistic_rows(result):
+    m = result["methods"]
+    cv = m["cvae"]
+    if "coverage90" not in cv:
+        return []
+    gauss = m.get("kf_ca_gauss")
+    f = lambda v: " ".join(f"{x:.3f}" for x in v)  # noqa: E731
+    rows = ["", "| role | coverage of the 90 % region per step | energy score per step | KF-CA Gaussian's energy score "
+            "| worse than the prior (> " + f"{cv['worse_than_prior_threshold_m']:g} m at the horizon) |",
+            "|---|---|---|---|---|"]
+    for role in ("ego", "pred"):
+        ref = f(gauss["energy_score"][role]) if gauss else "(uncalibrated model)"
+        rows.append(f"| {role} | {f(cv['coverage90'][role])} | {f(cv['energy_score'][role])} | {ref} "
+                    f"| {cv['worse_than_prior_rate'][role]:.4f} |")
+    rows += ["", "The 90 % region is the sample-covariance ellipse of the samples' positions at each step; the "
+             "KF-CA Gaussian has the spread `particlepred calibrate` fitted on validation."]
+    return rows
+
+
 def write_card(folder, predictor, result=None, eval_command=None):
     """(Re)write ``folder/README.md``; with ``result`` (from ``evaluate``) it includes the metrics."""
     meta = predictor.meta
@@ -60,10 +79,19 @@ def write_card(folder, predictor, result=None, eval_command=None):
         f"{meta.get('command')}",
         "```",
     ]
+    cal = predictor.calibration
+    if cal is not None:
+        f = lambda v: " ".join(f"{x:.2f}" for x in v)  # noqa: E731
+        lines += ["", "## Calibration", "",
+                  f"Spread factors on the samples' deviation from their mean (`calibration.json`), fitted on "
+                  f"{cal.meta.get('n_windows')} windows of {', '.join(cal.meta.get('files', []))} so that their 90 % "
+                  f"regions hold 90 % of the recorded futures: pred {f(cal.scale[0])}, ego {f(cal.scale[1])}.", "",
+                  "```bash", f"{cal.meta.get('command')}", "```"]
     if result is not None:
         lines += ["", "## Metrics", "", f"On {result['n_windows']} windows of {', '.join(result['files'])}"
                   f" (N = 100 samples, mean as the point prediction):", ""]
         lines += _rmse_rows(result)
+        lines += _probabilistic_rows(result)
         lines += ["", "```bash", f"{eval_command}", "```"]
     with atomic_path(os.path.join(folder, "README.md")) as tmp:
         with open(tmp, "w") as fh:

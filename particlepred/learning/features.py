@@ -50,6 +50,7 @@ class Batch:
     s0 : (W, 2) arc length of the cross point on those routes
     route_probs : (W, 2, R) or None, the route posteriors of (pred, ego) behind the frames
         (``routes="posterior"`` only)
+    s_now : (W, 2) or None, each vehicle's current arc length relative to the cross point
     """
 
     x: np.ndarray
@@ -60,6 +61,7 @@ class Batch:
     routes: np.ndarray
     s0: np.ndarray
     route_probs: np.ndarray | None = None
+    s_now: np.ndarray | None = None
 
 
 def _rot(xy, psi):
@@ -128,7 +130,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     F = n_future or (a["ego_xy"].shape[1] - H)
     W = scenes.n_windows
     rts, s0, probs = choose_frames(scenes, routeset, routes)
-    feats, prior_sd = [], np.zeros((W, 2, F, 2))
+    feats, prior_sd, s_rel = [], np.zeros((W, 2, F, 2)), np.zeros((W, 2))
     target = np.zeros((W, 2, F, 2)) if targets and a["ego_xy"].shape[1] >= H + F else None
     for j, role in enumerate(ROLES):
         xy, psi = a[f"{role}_xy"], a[f"{role}_psi"]
@@ -148,6 +150,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
             if target is not None:
                 gs, gd = path.to_frenet(xy[m, H : H + F])
                 target[m, j] = np.stack([gs - s0[m, j, None], gd], -1) - prior_sd[m, j]
+        s_rel[:, j] = s_now
         hist_local = _rot(xy[:, : H - 1] - now[:, None], psi0[:, None])
         prior_local = _rot(prior - now[:, None], psi0[:, None])
         speed = np.hypot(*a[f"{role}_v"][:, H - 1].T)
@@ -163,7 +166,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     else:
         K = a["surr_xy"].shape[1]
         surr, mask = np.zeros((W, K, N_SURR_FEAT)), np.zeros((W, K), bool)
-    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0, probs)
+    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0, probs, s_rel)
 
 
 def surround_features(scenes):

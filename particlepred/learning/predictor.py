@@ -1,7 +1,9 @@
 """A trained CVAE with everything it needs at inference: normalisation, prior KF, route set.
 
 A model folder holds ``weights.pt`` (tensors only, loaded with ``weights_only=True``),
-``config.json`` (architecture, horizon, KF noise, scenario, training record) and a model card.
+``config.json`` (architecture, horizon, KF noise, scenario, training record), a model card and,
+once ``particlepred calibrate`` has run, ``calibration.json`` (the samples' spread, fitted on
+validation: :mod:`~particlepred.learning.calibration`).
 """
 
 from __future__ import annotations
@@ -38,11 +40,12 @@ class CVAEPredictor:
         Scenario, horizon, training record.
     """
 
-    def __init__(self, model, x_mean, x_std, y_std, kf, meta):
+    def __init__(self, model, x_mean, x_std, y_std, kf, meta, calibration=None):
         self.model = model.eval()
         self.x_mean, self.x_std, self.y_std = x_mean, x_std, y_std
         self.kf = tuple(kf)
         self.meta = dict(meta)
+        self.calibration = calibration  # learning.calibration.Calibration, or None
 
     @property
     def n_future(self):
@@ -62,8 +65,11 @@ class CVAEPredictor:
         return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
                            surroundings=self.model.config.use_surr)
 
-    def sample(self, batch, routeset, n, generator):
+    def sample(self, batch, routeset, n, generator, calibrated=True):
         """``n`` joint futures per window.
+
+        ``calibrated``: scale the samples' spread by the model's calibration
+        (:mod:`~particlepred.learning.calibration`) where it has one.
 
         Returns
         -------
@@ -74,13 +80,20 @@ class CVAEPredictor:
         x, surr, mask = self.tensors(batch)
         res = self.model.sample(x, surr, mask, n, generator).double().numpy() * self.y_std
         sd = batch.prior_sd[:, None] + res
+        if calibrated and self.calibration is not None:
+            sd = self.calibration.apply(sd)
+        return {"sd": sd, "xy": self.to_xy(sd, batch, routeset), "routes": batch.routes, "s0": batch.s0}
+
+    @staticmethod
+    def to_xy(sd, batch, routeset):
+        """Pair-frame samples (W, N, 2, F, 2) to x, y on the batch's frame routes."""
         xy = np.empty(sd.shape)
         for j in range(len(ROLES)):
             for r in np.unique(batch.routes[:, j]):
                 m = batch.routes[:, j] == r
                 s = sd[m, :, j, :, 0] + batch.s0[m, j, None, None]
                 xy[m, :, j] = routeset.paths[r].to_cartesian(s, sd[m, :, j, :, 1])[0]
-        return {"sd": sd, "xy": xy, "routes": batch.routes, "s0": batch.s0}
+        return xy
 
     # -- persistence ----------------------------------------------------------------------
     def save(self, folder):
@@ -127,4 +140,6 @@ class CVAEPredictor:
         if x_mean.shape != (config.n_x,) or y_std.shape != (2, config.n_future, 2):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
         meta = {k: v for k, v in cfg.items() if k not in ("format", "cvae", "kf")}
-        return cls(model, x_mean, x_std, y_std, kf, meta)
+        from particlepred.learning.calibration import Calibration
+
+        return cls(model, x_mean, x_std, y_std, kf, meta, Calibration.load(folder, config.n_future))

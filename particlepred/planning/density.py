@@ -17,6 +17,12 @@ reports the share of draws that were clipped. The density is the unclipped Gauss
 that share is small (``evaluate --irl`` reports it as ``rational_density.clipped_share``;
 ``models/irl-ft*/README.md`` quotes it: 14 % at 1 s, 31 % at 3 s on the test recordings).
 
+**Calibration.** The Laplace spread is the max-ent model's own, and on validation it is too wide
+at 0.2 s and too narrow from 0.6 s (90 % coverage 0.97 falling to 0.75 at 1 s). :func:`fit_scale`
+fits one variance multiplier per step and axis on validation windows (``particlepred fit-regime``
+stores it beside the null's spread, which is calibrated the same way), and
+:meth:`RationalDensity.scaled` applies it to the density and its draws alike.
+
 **Scoring an observation.** :meth:`RationalDensity.logpdf_xy` scores a Cartesian point at a
 step: it is moved to the path frame, and the density carries the Jacobian of that map,
 |det ∂(s, d)/∂(x, y)| = 1 / |1 − κ d|; a tracker's position covariance Σ is rotated into the
@@ -59,6 +65,19 @@ class RationalDensity:
     cov_x: np.ndarray
     mean_sd: np.ndarray
     cov_sd: np.ndarray
+    scale: np.ndarray = None  # (F, 2) variance multipliers of (s, d) per step; None: 1
+
+    def scaled(self, scale):
+        """The density with each step's (s, d) spread calibrated: the deviation from the mean
+        multiplied by sqrt(scale[t]) per axis (``scale`` (F, 2), variance multipliers fitted on
+        validation by :func:`calibrate_scale`). Cross-step correlations are kept, so a draw
+        stays a smooth trajectory.
+        """
+        c = np.sqrt(np.asarray(scale, dtype=np.float64))
+        if c.shape != self.mean_sd.shape or not (np.isfinite(c).all() and (c > 0).all()):
+            raise ValueError(f"scale must be {self.mean_sd.shape} finite values > 0")
+        cov = self.cov_sd * c[:, :, None] * c[:, None, :]
+        return RationalDensity(self.problem, self.x_opt, self.cov_x, self.mean_sd, cov, c**2)
 
     @classmethod
     def at_optimum(cls, mpc, problem, result):
@@ -96,6 +115,11 @@ class RationalDensity:
         vpos = np.maximum(v, 0.0)  # a driver braking to a stop stays there
         s = p.s0 + p.dt * np.cumsum(vpos, -1)
         d = p.d_nom + xc[:, F:] @ rollout_matrices(F, p.dt)[1].T
+        if self.scale is not None:  # the calibrated spread about the optimum (see scaled)
+            c = np.sqrt(self.scale)
+            s = self.mean_sd[:, 0] + c[:, 0] * (s - self.mean_sd[:, 0])
+            d = self.mean_sd[:, 1] + c[:, 1] * (d - self.mean_sd[:, 1])
+            s = np.maximum.accumulate(np.maximum(s, p.s0), axis=-1)  # still never backwards
         return np.stack([s, d], -1), path_xy(p, s, d), float(clipped.mean())
 
     def _frame(self, xy, path):
@@ -147,6 +171,50 @@ class RationalMixture:
         parts = [np.log(w) + d.logpdf_xy(t, xy, path, obs_cov)
                  for w, d, path in zip(self.weights, self.densities, self.paths) if w > 0]
         return logsumexp(np.stack(parts), axis=0)
+
+
+def calibrate_scale(densities, truth_sd):
+    """Variance multipliers (F, 2) that calibrate the densities' (s, d) spread per step: the
+    mean squared standardised residual of the recorded futures, per step and axis (the
+    maximum-likelihood scale of a Gaussian's variance).
+
+    Parameters
+    ----------
+    densities : list of RationalDensity
+        One per validation window, on the route driven.
+    truth_sd : ndarray (W, F, 2)
+        The recorded futures in the same path frames.
+
+    Examples
+    --------
+    >>> class D: pass
+    >>> d = D(); d.mean_sd = np.zeros((1, 2)); d.cov_sd = np.eye(2)[None] * 4.0
+    >>> calibrate_scale([d, d], np.array([[[2.0, 1.0]], [[2.0, 1.0]]]))
+    array([[1.  , 0.25]])
+    """
+    z2 = np.array([(np.asarray(t) - d.mean_sd) ** 2 / np.diagonal(d.cov_sd, axis1=-2, axis2=-1)
+                   for d, t in zip(densities, truth_sd)])
+    return z2.mean(0)
+
+
+def fit_scale(cost_model, scenes, routeset, stride=1):
+    """:func:`calibrate_scale` on every ``stride``-th window of ``scenes`` (validation), each
+    window's MPC optimum on the route driven, given the ego's recorded future."""
+    from particlepred.planning.features import rollout
+    from particlepred.planning.mpc import MPC
+
+    mpc = MPC(cost_model)
+    windows = np.arange(0, scenes.n_windows, stride)
+    P, U = cost_model.problems(scenes, routeset, windows=windows)
+    dens, truth = [], []
+    for p, u_gt in zip(P, U):
+        res = mpc.optimum(p)
+        if res.fallback:
+            continue
+        dens.append(RationalDensity.at_optimum(mpc, p, res))
+        _, s_gt, d_gt = rollout(u_gt, p)
+        truth.append(np.stack([s_gt, d_gt], -1))
+    return calibrate_scale(dens, np.array(truth))
 
 
 def candidate_routes(route_probs, mass=0.95, max_routes=3):

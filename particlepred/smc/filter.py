@@ -100,6 +100,11 @@ class PredictionFilter:
         Kernel width of the learned density (default from ``models/regime-ft/``).
     null_sigma_m : array (F,), optional
         The null hypothesis' spread per step (default from ``models/regime-ft/``).
+    rational_scale : array (F, 2), optional
+        The rational density's calibration (:class:`~particlepred.smc.model.PairModel`;
+        default from ``models/regime-ft/``, none where the file has none).
+    concentration : float, optional
+        a + b of the regime posterior's Beta prior on ρ (default from ``models/regime-ft/``).
 
     Examples
     --------
@@ -117,15 +122,19 @@ class PredictionFilter:
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
                  seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=None, temperature=1.0,
-                 weighting="mixture", rational="irl", bandwidth_m=None, null_sigma_m=None):
+                 weighting="mixture", rational="irl", bandwidth_m=None, null_sigma_m=None, rational_scale=None,
+                 concentration=None):
         d = pretrained_settings(predictor.n_future, rational)
         self.model = PairModel(predictor, cost_model, routeset, n_particles, keep_tol_m, min_survivors, weighting,
                                temperature, rational, d.get("null_sigma_m") if null_sigma_m is None else null_sigma_m,
                                d["bandwidth_m"] if bandwidth_m is None else bandwidth_m,
-                               d["obs_floor_m"] if obs_sigma_m is None else obs_sigma_m)
+                               d["obs_floor_m"] if obs_sigma_m is None else obs_sigma_m,
+                               d.get("rational_scale") if rational_scale is None else rational_scale)
         self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
         self.n, self.weighting = n_particles, weighting
-        self.ratio = RegimePosterior(d["rho0"], d["switch_rate"], dt=DT) if ratio is None else ratio
+        self.ratio = (RegimePosterior(d["rho0"], d["switch_rate"], dt=DT,
+                                      concentration=d["concentration"] if concentration is None else concentration)
+                      if ratio is None else ratio)
         self.resampler = resampler
         self.rng = np.random.default_rng(seed)
         self.torch_generator = torch.Generator().manual_seed(seed)

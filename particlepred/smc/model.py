@@ -111,11 +111,15 @@ class PairModel:
         The learned density's kernel width.
     obs_floor_m : float
         Observation noise added to every observation's own covariance when scoring it.
+    rational_scale : array (F, 2), optional
+        Variance multipliers of the rational density's (s, d) spread per step, calibrated on
+        validation (:func:`~particlepred.planning.density.fit_scale`); None keeps the Laplace
+        spread as it is.
     """
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, keep_tol_m=0.2, min_survivors=20,
                  weighting="mixture", temperature=1.0, rational="irl", null_sigma_m=None, bandwidth_m=0.02,
-                 obs_floor_m=0.001):
+                 obs_floor_m=0.001, rational_scale=None):
         if weighting not in WEIGHTINGS:
             raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
         if rational not in RATIONALS:
@@ -136,6 +140,12 @@ class PairModel:
         self.n, self.keep_tol_m, self.min_survivors = n_particles, keep_tol_m, min_survivors
         self.weighting, self.temperature, self.rational_kind = weighting, temperature, rational
         self.null_sigma_m, self.bandwidth_m, self.obs_floor_m = null_sigma_m, bandwidth_m, obs_floor_m
+        if rational_scale is not None:
+            rational_scale = np.asarray(rational_scale, dtype=np.float64)
+            if rational_scale.shape != (predictor.n_future, 2) or not (np.isfinite(rational_scale).all()
+                                                                      and (rational_scale > 0).all()):
+                raise ValueError(f"rational_scale must be ({predictor.n_future}, 2) finite values > 0")
+        self.rational_scale = rational_scale
         self.mpc = MPC(cost_model)
 
     @property
@@ -200,7 +210,8 @@ class PairModel:
                 used[int(r)] = res.u
             if r == route:
                 opt = res
-            dens.append(RationalDensity.at_optimum(self.mpc, prob, res))
+            den = RationalDensity.at_optimum(self.mpc, prob, res)
+            dens.append(den if self.rational_scale is None else den.scaled(self.rational_scale))
             safety.append(self.mpc.state_costs(res.s[None], res.d[None], prob, terms="safety")[0])
         keep = w > 0
         mix = RationalMixture(w[keep] / w[keep].sum(), dens, [self.routeset.paths[r] for r, k in zip(routes, keep) if k])

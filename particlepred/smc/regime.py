@@ -157,8 +157,9 @@ class RegimePosterior(GridSummary):
         return float(s / (1.0 - s))
 
 
-def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, **kw):
-    """ρ₀ and λ maximising the summed log evidence of streams of (log p_R, log p_L) pairs.
+def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, concentrations=(2.0,), **kw):
+    """ρ₀, λ and the prior's concentration maximising the summed log evidence of streams of
+    (log p_R, log p_L) pairs.
 
     Parameters
     ----------
@@ -166,30 +167,35 @@ def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, **kw):
         Per stream, each assimilated observation's log predictive density under R and L.
     rho0_grid, rate_grid : array, optional
         Candidates (a grid search: the objective is cheap and has few local structures).
+    concentrations : sequence of float
+        Candidate a + b of the Beta prior (below 2 the prior is U-shaped: drivers are mostly
+        one kind or the other; above, they are alike).
 
     Returns
     -------
-    (rho0, switch_rate, table) : the best pair and {(rho0, rate): total log evidence}.
+    (rho0, switch_rate, concentration, table) : the best triple and
+        {(rho0, rate, concentration): total log evidence}.
     """
-    rho0_grid = np.array([0.01, 0.02, *np.linspace(0.05, 0.95, 19), 0.98]) if rho0_grid is None else rho0_grid
+    rho0_grid = np.array([0.002, 0.005, 0.01, 0.02, *np.linspace(0.05, 0.95, 19), 0.98]) if rho0_grid is None else rho0_grid
     rate_grid = np.array([0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0]) if rate_grid is None else rate_grid
     table = {}
-    for r0 in rho0_grid:
-        for lam in rate_grid:
-            post = RegimePosterior(float(r0), float(lam), dt, **kw)
-            tot = 0.0
-            for seq in log_l:
-                post.reset()
-                for lr, ll in seq:
-                    post.predict()
-                    if post.update(lr, ll):
-                        tot += post.log_evidence
-            table[(float(r0), float(lam))] = tot
+    for c in concentrations:
+        for r0 in rho0_grid:
+            for lam in rate_grid:
+                post = RegimePosterior(float(r0), float(lam), dt, concentration=float(c), **kw)
+                tot = 0.0
+                for seq in log_l:
+                    post.reset()
+                    for lr, ll in seq:
+                        post.predict()
+                        if post.update(lr, ll):
+                            tot += post.log_evidence
+                table[(float(r0), float(lam), float(c))] = tot
     best = max(table, key=table.get)
-    return best[0], best[1], table
+    return best[0], best[1], best[2], table
 
 
-DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "bandwidth_m": 0.02, "obs_floor_m": 0.001}
+DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "concentration": 2.0, "bandwidth_m": 0.02, "obs_floor_m": 0.001}
 
 
 def settings_path(n_future):
@@ -211,9 +217,9 @@ def pretrained_settings(n_future, rational="irl"):
     if path.exists():
         try:
             obj = json.loads(path.read_text())
-            out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m") if k in obj})
+            out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale") if k in obj})
             src = obj.get("null" if rational == "null" else "irl", {})
-            out.update({k: float(src[k]) for k in ("rho0", "switch_rate") if k in src})
+            out.update({k: float(src[k]) for k in ("rho0", "switch_rate", "concentration") if k in src})
         except (OSError, ValueError, TypeError, KeyError) as exc:
             from particlepred.errors import DataError
 
