@@ -83,3 +83,18 @@ def test_one_import_exposes_the_filter_without_loading_torch_or_numba():
 
     with pytest.raises(AttributeError, match="no attribute"):
         pp.not_a_name  # noqa: B018
+
+
+def test_the_stream_window_carries_the_reported_position_std():
+    """An Observation's covariance becomes the window's position std (the mean of
+    sqrt(trace / 2) over the history); without covariances it is 0, as for the recordings."""
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import ObservationBuffer
+
+    buf = ObservationBuffer()
+    for k in range(6):
+        for tid, cov in ((1, np.eye(2) * 0.01), (2, None)):
+            buf.add(Observation(t=0.2 * k, track_id=tid, x=2.0 * k + 10 * tid, y=0.0, vx=10.0, vy=0.0, heading=0.0,
+                                length=4.5, width=1.8, covariance=cov))
+    w = buf.window(1, 2)
+    assert abs(float(w.arrays["ego_pos_std"][0]) - 0.1) < 1e-12 and float(w.arrays["pred_pos_std"][0]) == 0.0

@@ -70,3 +70,42 @@ def test_a_vehicle_that_appears_inside_the_window_is_tracked_from_then_on():
     out, vel = _track(xy, v, np.array([0.05, 0.05]), np.random.default_rng(0))
     assert np.isfinite(out[0]).all() and np.isnan(out[1, :2]).all() and np.isfinite(out[1, 2:]).all()
     assert np.abs(out[1, 2:] - xy[1, 2:]).max() < 0.5
+
+
+def test_tracked_windows_record_the_std_the_tracker_reports_and_concat_keeps_it(scenes, tmp_path):
+    """The tracked copy carries each window's reported position std (the steady-state
+    tracker's own); a clean set concatenated with it reads 0; save/load keeps the key."""
+    from particlepred.learning.augment import _steady_state, tracker_pos_std
+    from particlepred.scenes.dataset import pos_std
+
+    t = tracked_histories(scenes, 0.1, np.random.default_rng(0), exact=True)
+    want = np.sqrt(_steady_state(0.1)[2][0, 0])
+    np.testing.assert_allclose(pos_std(t, "pred"), want)
+    assert float(tracker_pos_std(np.array([0.0]))[0]) == 0.0
+    both = SceneSet.concat([scenes, t])
+    np.testing.assert_array_equal(pos_std(both, "ego")[: scenes.n_windows], 0.0)
+    np.testing.assert_allclose(pos_std(both, "ego")[scenes.n_windows :], want)
+    both.save(tmp_path / "s.npz")
+    np.testing.assert_array_equal(pos_std(SceneSet.load(tmp_path / "s.npz"), "ego"), pos_std(both, "ego"))
+    assert not pos_std(scenes, "pred").any()  # the recordings are clean
+
+
+def test_a_noise_prior_takes_each_window_s_level_and_adds_it_as_an_input(scenes, ft_routes):
+    from particlepred.kinematics import KFConfig, kf_ca
+    from particlepred.learning.features import NoisePrior, build_batch
+
+    clean, noisy = KFConfig(q=30.0, r=0.005), KFConfig(q=0.3, r=0.2)
+    prior = NoisePrior((0.0, 0.09), ((clean, noisy), (clean, noisy)))
+    np.testing.assert_array_equal(prior.index(np.array([0.0, 0.004, 0.05, 0.2])), [0, 0, 1, 1])
+    assert NoisePrior.from_dict(prior.as_dict()) == prior
+    t = SceneSet.concat([scenes, tracked_histories(scenes, 0.1, np.random.default_rng(0), exact=True)])
+    b0 = build_batch(t, ft_routes, (clean, clean), n_future=5, targets=False)
+    b1 = build_batch(t, ft_routes, (clean, clean), n_future=5, targets=False, noise=prior)
+    assert b1.x.shape[1] == b0.x.shape[1] + 2
+    W, H = scenes.n_windows, scenes.n_hist
+    np.testing.assert_array_equal(b1.prior_sd[:W], b0.prior_sd[:W])  # level 0: the clean KF
+    assert not np.allclose(b1.prior_sd[W:], b0.prior_sd[W:])
+    ref = kf_ca(t.pred_xy[W:, :H], t.pred_v[W:, 0], 5, noisy)  # the tracked half: the noisy KF
+    got = b1.prior_sd[W:, 0]
+    s, d = ft_routes.paths[int(b1.routes[W, 0])].to_frenet(ref[:1])
+    np.testing.assert_allclose(got[0, :, 1], d[0], atol=1e-9)

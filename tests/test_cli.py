@@ -168,6 +168,7 @@ def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
 @pytest.mark.parametrize("args", [
     ["evaluate", "--n-samples", "0"], ["evaluate", "--seed", "-1"], ["train", "--epochs", "0"],
     ["fit-irl", "--stride", "0"], ["evaluate", "--entrance", "99999"], ["train", "--exclude-entrance", "5"],
+    ["train", "--noise-aware"], ["train", "--copies", "2"], ["train", "--copies", "0"],
 ])
 def test_bad_arguments_exit_2_without_traceback(tmp_path, args):
     from particlepred.resources import models_dir
@@ -177,6 +178,40 @@ def test_bad_arguments_exit_2_without_traceback(tmp_path, args):
             "fit-irl": ["--data-dir", str(data_dir()), "--files", "033-034", "--out", str(tmp_path / "c.json")]}
     r = run(args[0], *base[args[0]], *args[1:])
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stderr.strip()
+
+
+def test_calibrate_writes_beside_the_weights_and_refuses_training_recordings(tmp_path):
+    """``calibrate`` on recordings the model never fitted writes calibration.json into the
+    folder (then ``evaluate`` scores the calibrated KF-CA Gaussian too); on its own training
+    recordings it refuses in one line and writes nothing."""
+    import shutil
+
+    from particlepred.resources import models_dir
+
+    folder = tmp_path / "m"
+    shutil.copytree(models_dir() / "cvae-ft-1s", folder)
+    (folder / "calibration.json").unlink()
+    r = run("evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(folder), "--n-samples", "10",
+            "--json", str(tmp_path / "e.json"))
+    assert r.returncode == 0 and "kf_ca_gauss" not in json.loads((tmp_path / "e.json").read_text())["methods"]
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["train_files"] = cfg["train_files"] + ["vehicle_tracks_034"]  # as if it had trained on 034
+    (folder / "config.json").write_text(json.dumps(cfg))
+    r = run("calibrate", "--data-dir", str(data_dir()), "--files", "034", "--model", str(folder))
+    assert r.returncode == 2 and "vehicle_tracks_034 trained" in r.stderr and "Traceback" not in r.stderr
+    assert not (folder / "calibration.json").exists()
+    r = run("calibrate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(folder), "--n-samples", "20")
+    assert r.returncode == 0 and (folder / "calibration.json").exists()
+    r = run("evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(folder), "--n-samples", "10",
+            "--json", str(tmp_path / "e.json"))
+    assert r.returncode == 0 and "kf_ca_gauss" in json.loads((tmp_path / "e.json").read_text())["methods"]
+
+
+def test_evaluate_defaults_to_the_shipped_model_of_its_horizon(tmp_path):
+    js = tmp_path / "e.json"
+    assert main(["evaluate", "--data-dir", str(data_dir()), "--files", "033", "--n-samples", "10", "--json", str(js)]) == 0
+    out = json.loads(js.read_text())
+    assert out["model"].endswith("cvae-ft-1s") and out["horizon_s"] == 1.0
 
 
 def test_train_and_fit_irl_require_files(tmp_path):
@@ -212,10 +247,14 @@ def test_stream_json_contract(tmp_path):
 def test_stream_closed_loop_tells_the_hypotheses_apart(tmp_path):
     """--pred-follows: the observations are drawn from one hypothesis of the filter's own last
     prediction; the current mode's probability must end on that hypothesis' side, and each
-    step names what generated the observation it assimilated."""
+    step names what generated the observation it assimilated.
+
+    The clean-track model: there the two hypotheses' 0.2 s densities are apart. With the
+    default noise-aware model they overlap so much on these smoothed tracks that the mode needs
+    about 14 rational steps to notice (README, "Identifiability")."""
     from particlepred.resources import models_dir
 
-    base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s"),
+    base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s-clean"),
             "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--n-particles", "200"]
     last = {}
     for follows in ("rational", "learned", "switch"):

@@ -189,3 +189,36 @@ def test_a_corrupt_calibration_is_one_line(tiny, tmp_path, text, match):
     with pytest.raises(DataError, match=match) as exc:
         Calibration.load(tmp_path, F)
     assert "\n" not in str(exc.value)
+
+
+def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, ft_routes, tmp_path):
+    """Trained on clean windows plus a tracked copy: one KF per reported uncertainty level (the
+    clean level keeps a clean-track KF, the tracked ones trust positions less), residual scales
+    per level, and a folder that loads back to the same samples."""
+    from particlepred.learning.augment import tracked_histories
+    from particlepred.scenes.dataset import SceneSet
+
+    tr, va = embedded
+    rng = np.random.default_rng(0)
+    trt = SceneSet.concat([tr, tracked_histories(tr, 0.15, rng, levels=3)])
+    vat = SceneSet.concat([va, tracked_histories(va, 0.15, rng, levels=3)])
+    pred, _ = train_cvae(trt, vat, ft_routes, TrainConfig(epochs=3, hidden=32, z_dim=4, seed=2, noise_aware=True),
+                         progress=False)
+    noise = pred.noise_prior
+    assert noise.pos_std[0] == 0.0 and len(noise.pos_std) == 3
+    for role in noise.kf:
+        assert role[-1].r > role[0].r  # the noisiest level trusts each position least
+    assert pred.y_std.shape == (3, 2, pred.n_future, 2)
+    b = pred.batch(vat, ft_routes, "posterior", targets=False)
+    assert set(np.unique(b.levels)) == {0, 1, 2}
+    pred.save(tmp_path / "m")
+    back = CVAEPredictor.load(tmp_path / "m")
+    x1 = pred.sample(b, ft_routes, 3, torch.Generator().manual_seed(5))["xy"]
+    x2 = back.sample(back.batch(vat, ft_routes, "posterior", targets=False), ft_routes, 3,
+                     torch.Generator().manual_seed(5))["xy"]
+    np.testing.assert_array_equal(x1, x2)
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    cfg["noise_prior"] = {"pos_std": "oops"}
+    (tmp_path / "m" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match="noise_prior"):
+        CVAEPredictor.load(tmp_path / "m")

@@ -101,9 +101,9 @@ def stream(model, noise, seed=0):
     return rec, np.array(err), f
 
 
-tracked = CVAEPredictor.load(models_dir() / "cvae-ft-1s-tracked")  # trained with tracker noise too
+clean = CVAEPredictor.load(models_dir() / "cvae-ft-1s-clean")  # trained on the smoothed tracks only
 errors = {}
-for name, model, noise in (("cvae-ft-1s", cvae, 0.0), ("cvae-ft-1s", cvae, 0.1), ("cvae-ft-1s-tracked", tracked, 0.1)):
+for name, model, noise in (("cvae-ft-1s", cvae, 0.0), ("cvae-ft-1s", cvae, 0.1), ("cvae-ft-1s-clean", clean, 0.1)):
     rec, err, f = stream(model, noise)
     errors[name, noise] = np.median(err)
     table = rec.to_pandas()
@@ -112,17 +112,17 @@ for name, model, noise in (("cvae-ft-1s", cvae, 0.0), ("cvae-ft-1s", cvae, 0.1),
           f"{np.median(err):.3f} m; rho {table.rho_mean.iloc[0]:.2f} -> {table.rho_mean.iloc[-1]:.2f}, "
           f"P(rational now) mean {table.p_rational_now.mean():.2f}")
 print(table[["t", "rho_mean", "n_s", "n_opt", "ess"]].head(6).round(3).to_string(index=False))
-assert errors["cvae-ft-1s", 0.0] < 0.05 and errors["cvae-ft-1s-tracked", 0.1] < errors["cvae-ft-1s", 0.1]
+assert errors["cvae-ft-1s", 0.0] < 0.05 and errors["cvae-ft-1s", 0.1] < errors["cvae-ft-1s-clean", 0.1]
 
 # %% [markdown]
 # On the recording's own (smoothed) positions the learned samples explain each new position
-# to millimetres and the mode stays mostly learned. With 10 cm of tracker noise `cvae-ft-1s`,
-# trained on smoothed tracks, misses by decimetres, the mode turns rational (the learned samples
-# explain the noisy positions worse), and since the rational nominal comes from the same KF
-# tuned on clean tracks the set's mean misses by more still. `cvae-ft-1s-tracked` was also
-# trained on windows sent through such a tracker (`particlepred train ... --tracker-noise
-# 0.15`): its miss is about the tracker's own error, and the mode stays learned as on clean
-# tracks. Use it behind a real tracker; on the dataset's smooth tracks it is nearly as good.
+# to millimetres and the mode stays learned. The default `cvae-ft-1s` is noise-aware: each
+# `Observation`'s covariance (here the tracker's `P`) tells it how much to trust the history, it
+# picks the prior KF tuned for that uncertainty and sees the uncertainty as an input
+# (`NoisePrior` in `particlepred/learning/features.py`), so with 10 cm of tracker noise its miss is
+# about the tracker's own error. `cvae-ft-1s-clean`, trained on the smoothed tracks alone, trusts
+# every tracked position, extrapolates the jitter and misses by decimetres; its mode turns
+# rational because the learned samples explain the noisy positions worse.
 
 # %% [markdown]
 # ## The corner cases (paper Sec. IV-B-3)

@@ -8,6 +8,7 @@ stderr and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from particlepred.cli.common import _data_args, _int_at_least
@@ -15,6 +16,7 @@ from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
 from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
 from particlepred.cli.models import cmd_calibrate, cmd_evaluate, cmd_fit_irl, cmd_train
 from particlepred.errors import ParticlepredError
+from particlepred.resources import models_dir
 
 
 def build_parser():
@@ -50,6 +52,10 @@ def build_parser():
     p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
     p.add_argument("--tracker-noise", type=float, default=0.0,
                    help="also train on the windows as a KF tracker on positions with up to this noise (m) delivers them")
+    p.add_argument("--copies", type=_int_at_least(1), default=1,
+                   help="with --tracker-noise: training holds this many copies of the clean windows, each with its own tracked copy")
+    p.add_argument("--noise-aware", action="store_true",
+                   help="with --tracker-noise: a KF prior per reported position uncertainty, and that uncertainty as an input")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -81,7 +87,7 @@ def build_parser():
 
     p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
     _data_args(p)
-    p.add_argument("--model", required=True, help="model folder")
+    p.add_argument("--model", help="model folder (default: models/cvae-ft-1s, or models/cvae-ft-3s with --horizon 3)")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s (default 1)")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
@@ -105,8 +111,10 @@ def build_parser():
 
     p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")
     _data_args(p, files_required=True)
-    p.add_argument("--model", required=True, help="1 s CVAE model folder")
-    p.add_argument("--irl", required=True, help="IRL cost file")
+    p.add_argument("--model", default=os.fspath(models_dir() / "cvae-ft-1s"),
+                   help="CVAE model folder (default: models/cvae-ft-1s)")
+    p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
+                   help="IRL cost file of the model's horizon (default: models/irl-ft/cost.json)")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--pair", help="EGO,PRED track ids (default: the longest stream of the first recording)")
     p.add_argument("--n-particles", type=_int_at_least(10), default=1000)

@@ -28,6 +28,10 @@ def cmd_train(args):
         files, val = files[:-n_val], files[-n_val:]
     if not files:
         raise ParticlepredError("no training recordings left after the validation split")
+    if args.copies > 1 and not args.tracker_noise:
+        raise ParticlepredError("--copies repeats the clean and the tracked windows: add --tracker-noise")
+    if args.noise_aware and not args.tracker_noise:
+        raise ParticlepredError("--noise-aware needs tracked windows to tune on: add --tracker-noise")
     n_future = int(round(args.horizon / 0.2))
     tr, va = _scenes_for(files, rs, n_future), _scenes_for(val, rs, n_future)
     if args.exclude_entrance is not None:
@@ -41,11 +45,13 @@ def cmd_train(args):
         from particlepred.learning.augment import tracked_histories
         from particlepred.scenes.dataset import SceneSet
 
-        # the clean windows plus one copy as a noisy tracker would deliver them, in both splits
+        # the clean windows plus a copy as a noisy tracker would deliver them, in both splits;
+        # --copies repeats both in training, each tracked copy with its own noise
         rng = np.random.default_rng(args.seed)
-        tr = SceneSet.concat([tr, tracked_histories(tr, args.tracker_noise, rng)])
+        tr = SceneSet.concat([part for _ in range(args.copies) for part in (tr, tracked_histories(tr, args.tracker_noise, rng))])
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
-    cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta)
+    cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
+                      noise_aware=args.noise_aware)
     pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
     pred.meta.update(
         scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or
@@ -91,6 +97,10 @@ def cmd_evaluate(args):
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.viz import plot_samples, save_figure
 
+    if args.model is None:  # the shipped default of the horizon
+        from particlepred.resources import models_dir
+
+        args.model = os.fspath(models_dir() / f"cvae-ft-{args.horizon:g}s")
     pred = CVAEPredictor.load(args.model)
     horizon = args.horizon
     if int(round(horizon / 0.2)) != pred.n_future:

@@ -6,10 +6,10 @@ import numpy as np
 import torch
 
 from particlepred.errors import DataError
-from particlepred.evaluation.baselines import constant_velocity, kf_ca
+from particlepred.evaluation.baselines import constant_velocity
 from particlepred.evaluation.metrics import (collision_rate, coverage90, energy_score_steps, min_ade_fde,
                                             rmse_table)
-from particlepred.learning.features import ROLES
+from particlepred.learning.features import ROLES, kf_prior
 
 
 def _entry(routeset, r):
@@ -82,7 +82,8 @@ def evaluate(predictor, scenes, routeset, n_samples=100, seed=0):
     methods = {"cvae": _method(out["xy"][:, :, 0], out["xy"][:, :, 1], gt, now, psi0, dims, samples=True)}
     cv = {r: constant_velocity(now[r], a[f"{r}_v"][:, H - 1], F)[:, None] for r in ROLES}
     methods["cv"] = _method(cv["pred"], cv["ego"], gt, now, psi0, dims)
-    kf = {r: kf_ca(a[f"{r}_xy"][:, :H], a[f"{r}_v"][:, 0], F, predictor.kf[j])[:, None] for j, r in enumerate(ROLES)}
+    # the model's own prior: its KF, or with a noise prior the KF of each window's level
+    kf = {r: kf_prior(scenes, j, F, predictor.kf, predictor.noise_prior)[0][:, None] for j, r in enumerate(ROLES)}
     methods["kf_ca"] = _method(kf["pred"], kf["ego"], gt, now, psi0, dims)
     _probabilistic_scores(methods, predictor, batch, out, kf, gt, seed)
     result = {"n_windows": int(scenes.n_windows), "horizon_s": round(F * 0.2, 6), "methods": methods}

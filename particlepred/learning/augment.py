@@ -6,10 +6,13 @@ decimetres of noise, filtered, and a CVAE trained on smooth histories extrapolat
 every history of a scene set (ego, pred, surrounding vehicles) by the output of a filterpy
 constant-acceleration ``KalmanFilter`` run on the recorded positions plus Gaussian noise of a
 level drawn per window, velocities included; the futures, the training targets, stay as
-recorded.
+recorded. Each window records the tracker's reported position std (``ego_pos_std``,
+``pred_pos_std``), as an :class:`~particlepred.adapters.Observation`'s covariance would carry it.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
@@ -35,6 +38,16 @@ def _steady_state(sigma, n_settle=200):
         kf.predict()
         kf.update(np.zeros(1))
     return kf.F.copy(), kf.K[:, 0].copy(), kf.P.copy()
+
+
+def tracker_pos_std(sigma):
+    """The steady-state tracker's own position std per axis (what it reports as its covariance)
+    at measurement noise levels ``sigma`` (array), m; 0 at level 0."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    out = np.zeros(sigma.shape)
+    for level in np.unique(sigma[sigma > 0]):
+        out[sigma == level] = math.sqrt(_steady_state(float(level))[2][0, 0])
+    return out
 
 
 def _track(xy, v, sigma, rng):
@@ -111,6 +124,7 @@ def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
         xy, v = _track(a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H], sigma, rng)
         a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H] = xy, v
         a[f"{role}_psi"][:, :H] = np.where(sigma[:, None] > 0, _heading(v, a[f"{role}_psi"][:, :H]), a[f"{role}_psi"][:, :H])
+        a[f"{role}_pos_std"] = tracker_pos_std(sigma)  # what the tracker would report
     S = a["surr_xy"]
     if S.size:
         K = S.shape[1]

@@ -109,7 +109,7 @@ def fit_calibration(predictor, scenes, routeset, n_samples=100, seed=0):
     """
     import torch
 
-    from particlepred.kinematics import kf_ca
+    from particlepred.learning.features import kf_prior
 
     a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
     if scenes.n_windows == 0 or a["pred_xy"].shape[1] - H < F:
@@ -122,8 +122,8 @@ def fit_calibration(predictor, scenes, routeset, n_samples=100, seed=0):
         cal = Calibration(scale, np.ones((2, F)))
         xy = predictor.to_xy(cal.apply(out["sd"]), batch, routeset)
         scale = scale * np.stack([_scale_for(xy[:, :, j], truth[:, j]) for j in range(2)])
-    sigma = np.stack([np.sqrt(((kf_ca(a[f"{r}_xy"][:, :H], a[f"{r}_v"][:, 0], F, predictor.kf[j])
-                                 - truth[:, j]) ** 2).mean(axis=(0, 2))) for j, r in enumerate(ROLES)])
+    sigma = np.stack([np.sqrt(((kf_prior(scenes, j, F, predictor.kf, predictor.noise_prior)[0] - truth[:, j]) ** 2)
+                              .mean(axis=(0, 2))) for j in range(len(ROLES))])
     meta = {"n_windows": int(scenes.n_windows), "n_samples": int(n_samples), "seed": int(seed),
             "files": [os.path.basename(str(f)) for f in scenes.meta.get("files", [])]}
     if not (np.isfinite(scale).all() and math.isfinite(float(sigma.sum()))):

@@ -70,7 +70,13 @@ def write_card(folder, predictor, result=None, eval_command=None):
         "## Model and training",
         "",
         f"- config: `{json.dumps(c.as_dict())}`",
-        f"- KF prior (pred, ego): `{json.dumps([k.__dict__ for k in predictor.kf])}` (tuned on the training windows)",
+        *([f"- KF prior (pred, ego): `{json.dumps([k.__dict__ for k in predictor.kf])}` (tuned on the training windows)"]
+          if predictor.noise_prior is None else []),
+        *([f"- noise-aware prior: one KF per reported position std "
+           f"({', '.join(f'{v:.3f}' for v in predictor.noise_prior.pos_std)} m), each tuned on the training windows "
+           f"of its level (pred: {', '.join(f'q {k.q:g} r {k.r:g}' for k in predictor.noise_prior.kf[0])}); "
+           "the std is an input, and the residuals are normalised per level (`NoisePrior` in "
+           "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None else []),
         f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
         "",
         "Reproduce:",

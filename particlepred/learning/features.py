@@ -23,12 +23,13 @@ vehicles' relative states (a separate set input).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from particlepred.kinematics import KFConfig, kf_ca
 from particlepred.geometry.route_posterior import route_posterior
+from particlepred.scenes.dataset import pos_std
 
 ROLES = ("pred", "ego")
 CURV_AHEAD_M = (0.0, 5.0, 10.0, 20.0, 30.0, 45.0)
@@ -51,6 +52,7 @@ class Batch:
     route_probs : (W, 2, R) or None, the route posteriors of (pred, ego) behind the frames
         (``routes="posterior"`` only)
     s_now : (W, 2) or None, each vehicle's current arc length relative to the cross point
+    levels : (W, 2) or None, each vehicle's uncertainty level (with a :class:`NoisePrior`)
     """
 
     x: np.ndarray
@@ -62,6 +64,43 @@ class Batch:
     s0: np.ndarray
     route_probs: np.ndarray | None = None
     s_now: np.ndarray | None = None
+    levels: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class NoisePrior:
+    """The KF prior as a function of the history's position uncertainty.
+
+    A tracker's successive estimates are themselves filtered, so their errors are correlated
+    in time: fed to the prior's KF as independent measurements with the tracker's own variance,
+    they make it overconfident. Instead the prior's noise (q, r) is tuned on training windows
+    at each uncertainty level, as the tracker delivered them (:mod:`~particlepred.learning.augment`),
+    and a window takes the level nearest its own reported std (in log(std + 1 cm)). The
+    network also sees log(std + 1 cm), and its residuals are normalised per level (a clean
+    window's residual is 5–100× smaller than a tracked one's, and normalised together the clean
+    windows would hardly count in the loss), so one model serves clean and tracked histories.
+
+    Attributes
+    ----------
+    pos_std : tuple of float
+        The levels, m (0 is the smoothed recordings).
+    kf : tuple of (tuple of KFConfig)
+        Per role (pred, ego), one config per level.
+    """
+
+    pos_std: tuple
+    kf: tuple
+
+    def index(self, std):
+        lv = np.log(np.asarray(self.pos_std) + 0.01)
+        return np.abs(np.log(np.asarray(std, dtype=np.float64)[:, None] + 0.01) - lv[None]).argmin(1)
+
+    def as_dict(self):
+        return {"pos_std": list(self.pos_std), "kf": [[asdict(k) for k in role] for role in self.kf]}
+
+    @classmethod
+    def from_dict(cls, obj):
+        return cls(tuple(float(v) for v in obj["pos_std"]), tuple(tuple(KFConfig(**k) for k in role) for role in obj["kf"]))
 
 
 def _rot(xy, psi):
@@ -106,8 +145,25 @@ def choose_frames(scenes, routeset, routes="truth"):
     return rts, s0, probs
 
 
+def kf_prior(scenes, j, n_future, kf, noise=None):
+    """The KF-CA prior of role ``j`` (0 pred, 1 ego) in x, y (W, F, 2), and each window's
+    uncertainty level (W,) (None without a :class:`NoisePrior`): the one KF ``kf[j]``, or the
+    level's own."""
+    role = ROLES[j]
+    a, H = scenes.arrays, scenes.n_hist
+    xy, v0 = a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0]
+    if noise is None:
+        return kf_ca(xy, v0, n_future, kf[j]), None
+    level = noise.index(pos_std(scenes, role))
+    prior = np.zeros((len(xy), n_future, 2))
+    for lv in np.unique(level):
+        m = level == lv
+        prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv])
+    return prior, level
+
+
 def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True,
-                surroundings=True):
+                surroundings=True, noise=None):
     """Features, prior and (if the future is in ``scenes``) targets for every window.
 
     Parameters
@@ -124,6 +180,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         does not need them).
     surroundings : bool
         Build the surrounding-vehicle features (a model without them gets empty ones).
+    noise : NoisePrior, optional
+        A prior per uncertainty level (in place of ``kf``) and the uncertainty as an input.
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -131,11 +189,14 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     W = scenes.n_windows
     rts, s0, probs = choose_frames(scenes, routeset, routes)
     feats, prior_sd, s_rel = [], np.zeros((W, 2, F, 2)), np.zeros((W, 2))
+    levels = None if noise is None else np.zeros((W, 2), np.int64)
     target = np.zeros((W, 2, F, 2)) if targets and a["ego_xy"].shape[1] >= H + F else None
     for j, role in enumerate(ROLES):
         xy, psi = a[f"{role}_xy"], a[f"{role}_psi"]
         now, psi0 = xy[:, H - 1], psi[:, H - 1]
-        prior = kf_ca(xy[:, :H], a[f"{role}_v"][:, 0], F, kf[j])
+        prior, level = kf_prior(scenes, j, F, kf, noise)
+        if noise is not None:
+            levels[:, j], std = level, pos_std(scenes, role)
         s_now = np.zeros(W)
         d_now = np.zeros(W)
         curv = np.zeros((W, len(CURV_AHEAD_M)))
@@ -156,6 +217,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         speed = np.hypot(*a[f"{role}_v"][:, H - 1].T)
         feats += [hist_local.reshape(W, -1), prior_local.reshape(W, -1), speed[:, None], s_now[:, None],
                   d_now[:, None], curv * 10.0, a[f"{role}_dims"]]
+        if noise is not None:
+            feats.append(np.log(std + 0.01)[:, None])
     # the pred relative to the ego, in the ego's frame
     e_now, e_psi = a["ego_xy"][:, H - 1], a["ego_psi"][:, H - 1]
     rel = _rot(a["pred_xy"][:, H - 1] - e_now, e_psi)
@@ -166,7 +229,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     else:
         K = a["surr_xy"].shape[1]
         surr, mask = np.zeros((W, K, N_SURR_FEAT)), np.zeros((W, K), bool)
-    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0, probs, s_rel)
+    return Batch(np.concatenate(feats, 1), surr, mask, prior_sd, target, rts, s0, probs, s_rel, levels)
 
 
 def surround_features(scenes):

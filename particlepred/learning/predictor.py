@@ -19,7 +19,7 @@ from particlepred._atomic import atomic_path
 from particlepred.errors import DataError
 from particlepred.kinematics import KFConfig
 from particlepred.learning.cvae import CVAE, CVAEConfig
-from particlepred.learning.features import ROLES, build_batch
+from particlepred.learning.features import ROLES, NoisePrior, build_batch
 
 FORMAT = "particlepred-cvae-1"
 
@@ -32,8 +32,9 @@ class CVAEPredictor:
     model : CVAE
     x_mean, x_std : ndarray (n_x,)
         Input normalisation (training windows).
-    y_std : ndarray (2, F, 2)
-        Residual scale per role, step and coordinate.
+    y_std : ndarray (2, F, 2) or (L, 2, F, 2)
+        Residual scale per role, step and coordinate (per uncertainty level of the model's
+        :class:`~particlepred.learning.features.NoisePrior`, where it has one).
     kf : (KFConfig, KFConfig)
         Prior / baseline KF of (pred, ego), tuned on training windows.
     meta : dict
@@ -63,7 +64,21 @@ class CVAEPredictor:
     def batch(self, scenes, routeset, routes="posterior", targets=True):
         """Model inputs for ``scenes`` (see :func:`particlepred.learning.features.build_batch`)."""
         return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
-                           surroundings=self.model.config.use_surr)
+                           surroundings=self.model.config.use_surr, noise=self.noise_prior)
+
+    def y_scale(self, batch):
+        """The residual scale of each window (W, 2, F, 2)."""
+        W = len(batch.x)
+        if self.y_std.ndim == 3:
+            return np.broadcast_to(self.y_std, (W,) + self.y_std.shape)
+        return np.stack([self.y_std[batch.levels[:, j], j] for j in range(len(ROLES))], 1)
+
+    @property
+    def noise_prior(self):
+        """The model's :class:`~particlepred.learning.features.NoisePrior`, or None (a model of
+        clean tracks, its prior the one KF in ``kf``)."""
+        obj = self.meta.get("noise_prior")
+        return None if obj is None else NoisePrior.from_dict(obj)
 
     def sample(self, batch, routeset, n, generator, calibrated=True):
         """``n`` joint futures per window.
@@ -78,7 +93,7 @@ class CVAEPredictor:
             ``xy`` (W, n, 2, F, 2): Cartesian; ``routes`` (W, 2) and ``s0`` (W, 2) of the frame.
         """
         x, surr, mask = self.tensors(batch)
-        res = self.model.sample(x, surr, mask, n, generator).double().numpy() * self.y_std
+        res = self.model.sample(x, surr, mask, n, generator).double().numpy() * self.y_scale(batch)[:, None]
         sd = batch.prior_sd[:, None] + res
         if calibrated and self.calibration is not None:
             sd = self.calibration.apply(sd)
@@ -137,7 +152,12 @@ class CVAEPredictor:
         except (RuntimeError, KeyError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise DataError(f"{wpath}: weights do not match {cpath} ({first})") from None
-        if x_mean.shape != (config.n_x,) or y_std.shape != (2, config.n_future, 2):
+        try:
+            n_levels = len(NoisePrior.from_dict(cfg["noise_prior"]).pos_std) if "noise_prior" in cfg else None
+        except (TypeError, KeyError, ValueError) as exc:
+            raise DataError(f"{cpath}: corrupt noise_prior ({type(exc).__name__}: {exc})") from None
+        if x_mean.shape != (config.n_x,) or y_std.shape[-3:] != (2, config.n_future, 2) or \
+                y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
         meta = {k: v for k, v in cfg.items() if k not in ("format", "cvae", "kf")}
         from particlepred.learning.calibration import Calibration

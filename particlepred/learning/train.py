@@ -37,6 +37,7 @@ class TrainConfig:
     dropout: float = CVAEConfig.dropout
     use_surr: bool = CVAEConfig.use_surr
     frames: str = "posterior"
+    noise_aware: bool = False  # a prior per tracker uncertainty level, and the level as an input
 
 
 def _tune_kfs(scenes, n_future):
@@ -46,6 +47,34 @@ def _tune_kfs(scenes, n_future):
         cfg, _ = tune_kf(a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0], a[f"{role}_xy"][:, H : H + n_future])
         out.append(cfg)
     return tuple(out)
+
+
+NOISE_GRID_R = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)  # m: tracked histories want more than clean ones
+
+
+def _noise_prior(scenes, n_future):
+    """A KF per role and uncertainty level, each tuned on the training windows of its level."""
+    from particlepred.learning.features import NoisePrior
+    from particlepred.scenes.dataset import pos_std
+
+    a, H = scenes.arrays, scenes.n_hist
+    stds = [np.round(pos_std(scenes, r), 6) for r in ROLES]
+    levels = tuple(float(v) for v in np.unique(np.concatenate(stds)))
+    kfs = []
+    for j, role in enumerate(ROLES):
+        per = []
+        for lv in levels:
+            m = stds[j] == lv
+            if m.sum() < 50:  # too few windows of this level for this role: the nearest tuned one
+                per.append(None)
+                continue
+            cfg, _ = tune_kf(a[f"{role}_xy"][m, :H], a[f"{role}_v"][m, 0], a[f"{role}_xy"][m, H : H + n_future],
+                             grid_r=NOISE_GRID_R)
+            per.append(cfg)
+        done = [k for k, c in enumerate(per) if c is not None]
+        kfs.append(tuple(per[k] if per[k] is not None else per[min(done, key=lambda i: abs(i - k))]
+                         for k in range(len(levels))))
+    return NoisePrior(levels, tuple(kfs))
 
 
 def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progress=True, max_seconds=None):
@@ -61,21 +90,28 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     H = train_scenes.n_hist
     F = train_scenes.arrays["ego_xy"].shape[1] - H
     kf = _tune_kfs(train_scenes, F)
+    noise = _noise_prior(train_scenes, F) if config.noise_aware else None
     # The frames of inference (routes from the 1 s history), not the driven routes: the
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
-    tr = build_batch(train_scenes, routeset, kf, config.frames)
-    va = build_batch(val_scenes, routeset, kf, config.frames)
+    tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise)
+    va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise)
     x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6
-    y_std = tr.target.std(0) + 1e-3
+    if noise is None:
+        y_std = tr.target.std(0) + 1e-3
+    else:  # per level (see NoisePrior): a level a role never has gets that role's overall scale
+        y_std = np.stack([np.stack([tr.target[tr.levels[:, j] == lv, j].std(0) if (tr.levels[:, j] == lv).sum() > 1
+                                    else tr.target[:, j].std(0) for j in range(len(ROLES))])
+                          for lv in range(len(noise.pos_std))]) + 1e-3
     cvae_cfg = CVAEConfig(n_x=tr.x.shape[1], n_future=F, z_dim=config.z_dim, hidden=config.hidden,
                           beta=config.beta, dropout=config.dropout, use_surr=config.use_surr)
     model = CVAE(cvae_cfg)
-    pred = CVAEPredictor(model, x_mean, x_std, y_std, kf, {})
+    extra = {} if noise is None else {"noise_prior": noise.as_dict()}
+    pred = CVAEPredictor(model, x_mean, x_std, y_std, kf, extra)
     Xt, St, Mt = pred.tensors(tr)
-    Yt = torch.as_tensor(tr.target / y_std, dtype=torch.float32)
+    Yt = torch.as_tensor(tr.target / pred.y_scale(tr), dtype=torch.float32)
     Xv, Sv, Mv = pred.tensors(va)
-    Yv = torch.as_tensor(va.target / y_std, dtype=torch.float32)
+    Yv = torch.as_tensor(va.target / pred.y_scale(va), dtype=torch.float32)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=8)
     gen = torch.Generator().manual_seed(config.seed)
@@ -121,5 +157,5 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     model.load_state_dict(best_state)
     hist["seconds"] = time.time() - t0
     hist["epochs_run"] = len(hist["val"])
-    meta = {"train_config": asdict(config), "history": hist}
+    meta = {"train_config": asdict(config), "history": hist, **extra}
     return CVAEPredictor(model, x_mean, x_std, y_std, kf, meta), hist

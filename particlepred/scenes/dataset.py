@@ -22,6 +22,9 @@ t_ego, t_pred       (W,)             time from t0 until each reaches it, s
 surr_xy             (W, K, H, 2)     surrounding vehicles' histories, NaN where absent
 surr_psi            (W, K, H)
 surr_dims           (W, K, 2)        NaN where absent
+ego_pos_std,        (W,)             optional: the histories' position uncertainty, m (a
+pred_pos_std                         tracker's reported std; absent or 0 for the smoothed
+                                     recordings)
 ==================  ===============  ==================================================
 
 Split by recording with :meth:`SceneSet.subset_files`, never by window.
@@ -44,6 +47,13 @@ KEYS = (
     "pred_route ego_routes pred_routes ego_sd pred_sd s0_ego s0_pred cross_xy t_ego t_pred surr_xy "
     "surr_psi surr_dims"
 ).split()
+OPTIONAL = ("ego_pos_std", "pred_pos_std")  # (W,) each; a set without them is clean (0)
+
+
+def pos_std(scenes, role):
+    """The ``role``'s history position uncertainty per window (W,), m: 0 where the set has none."""
+    a = scenes.arrays
+    return np.asarray(a[f"{role}_pos_std"], dtype=np.float64) if f"{role}_pos_std" in a else np.zeros(scenes.n_windows)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,7 +108,11 @@ class SceneSet:
         sets = list(sets)
         if any(s.meta["files"] != sets[0].meta["files"] for s in sets):
             raise ValueError("concat: the sets come from different recordings")
-        return cls({k: np.concatenate([s.arrays[k] for s in sets]) for k in sets[0].arrays}, sets[0].meta)
+        out = {k: np.concatenate([s.arrays[k] for s in sets]) for k in KEYS}
+        for k in OPTIONAL:  # a clean set concatenated with a tracked one: its uncertainty is 0
+            if any(k in s.arrays for s in sets):
+                out[k] = np.concatenate([pos_std(s, k.split("_")[0]) for s in sets])
+        return cls(out, sets[0].meta)
 
     def subset_files(self, names):
         """The windows of the recordings called ``names`` (a split by recording file)."""
@@ -126,6 +140,7 @@ class SceneSet:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["header"]))
                 arrays = {k: z[f"a_{k}"] for k in KEYS}
+                arrays.update({k: z[f"a_{k}"] for k in OPTIONAL if f"a_{k}" in z.files})
         except Exception as exc:
             raise DataError(f"{path}: corrupt scene file ({type(exc).__name__}: {exc})") from None
         if meta.pop("format", None) != FORMAT:

@@ -40,11 +40,27 @@ class GridSummary:
         return float(self.rho[np.argmax(self.marginal)])
 
     def credible_interval(self, mass=0.9):
-        """Equal-tailed interval of the grid posterior."""
-        c = np.cumsum(self.marginal)
-        lo = self.rho[np.searchsorted(c, (1 - mass) / 2)]
-        hi = self.rho[min(np.searchsorted(c, 1 - (1 - mass) / 2), len(c) - 1)]
-        return float(lo), float(hi)
+        """Equal-tailed interval of the grid posterior, each cell's mass spread uniformly over
+        the cell (the CDF interpolated between cell edges): with most of the mass in one cell,
+        the quantiles fall inside that cell rather than both on its centre.
+
+        Examples
+        --------
+        >>> class G(GridSummary):
+        ...     rho = (np.arange(10) + 0.5) / 10
+        ...     marginal = np.r_[1.0, np.zeros(9)]
+        >>> G().credible_interval()
+        (0.005, 0.095)
+        """
+        p = np.asarray(self.marginal, dtype=np.float64)
+        edges = np.concatenate([[0.0], 0.5 * (self.rho[1:] + self.rho[:-1]), [1.0]])
+        cdf = np.concatenate([[0.0], np.cumsum(p) / p.sum()])
+        out = []
+        for q in ((1 - mass) / 2, 1 - (1 - mass) / 2):
+            k = int(np.clip(np.searchsorted(cdf, q, side="left"), 1, len(p)))  # the cell where the CDF reaches q
+            frac = (q - cdf[k - 1]) / (cdf[k] - cdf[k - 1]) if cdf[k] > cdf[k - 1] else 0.0
+            out.append(round(float(edges[k - 1] + frac * (edges[k] - edges[k - 1])), 12))
+        return out[0], out[1]
 
 
 class RatioPosterior(GridSummary):

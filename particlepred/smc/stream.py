@@ -13,7 +13,7 @@ from collections import deque
 
 import numpy as np
 
-from particlepred.scenes.dataset import KEYS, SceneSet
+from particlepred.scenes.dataset import KEYS, OPTIONAL, SceneSet
 
 DT = 0.2
 
@@ -64,6 +64,7 @@ class ObservationBuffer:
             a[f"{role}_v"] = np.array([[o.vx, o.vy] for o in obs])[None]
             a[f"{role}_psi"] = np.array([o.heading for o in obs])[None]
             a[f"{role}_dims"] = np.array([[obs[-1].length, obs[-1].width]])
+            a[f"{role}_pos_std"] = np.array([_pos_std(obs)])
         now = {r: a[f"{r}_xy"][0, -1] for r in ("ego", "pred")}
         t0 = self.tracks[ego_id][-1].t
         near = []
@@ -91,5 +92,19 @@ class ObservationBuffer:
         a["cross_xy"] = np.full((1, 2), np.nan)
         a["ego_routes"] = a["pred_routes"] = np.zeros((1, max(len(self.meta["routes"]), 1)), bool)
         a["ego_sd"] = a["pred_sd"] = np.full((1, H, 2), np.nan)
-        assert set(a) == set(KEYS)
+        assert set(a) == set(KEYS) | set(OPTIONAL)
         return SceneSet(a, self.meta)
+
+
+def _pos_std(obs):
+    """The history's position std per axis from the observations' covariances (the mean of
+    sqrt(trace / 2) over those that carry a finite, positive semi-definite one; 0 without)."""
+    vals = []
+    for o in obs:
+        c = getattr(o, "covariance", None)
+        if c is None:
+            continue
+        c = np.asarray(c, dtype=np.float64)
+        if c.shape == (2, 2) and np.isfinite(c).all() and np.trace(c) >= 0:
+            vals.append(np.sqrt(np.trace(c) / 2.0))
+    return float(np.mean(vals)) if vals else 0.0
