@@ -160,6 +160,11 @@ def corner_cases(scenes, routeset, predictor, cost_model, speeds=SPEEDS, r_value
             "n_scenes": len(cands), "n_cases": len(every),
             "n_cases_cvae_collides": sum(x["collision_rate_cvae"] > 0 for x in every),
             "n_cases_filter_above_cvae": sum(x["collision_rate_filter"] > x["collision_rate_cvae"] for x in every),
+            # the paper's claim is about the cases the CVAE fails: there the filter must not be worse
+            "n_cases_filter_above_cvae_where_cvae_fails": sum(
+                x["collision_rate_filter"] > x["collision_rate_cvae"] for x in every if x["collision_rate_cvae"] > 0),
+            "max_filter_rate_where_filter_above_cvae": max(
+                [x["collision_rate_filter"] for x in every if x["collision_rate_filter"] > x["collision_rate_cvae"]], default=None),
             "max_filter_rate_feasible_by_r": {f"{r:g}": max([x["collision_rate_filter_by_r"][f"{r:g}"] for x in feas], default=None)
                                               for r in r_values},
             "mean_cvae_rate": float(np.mean([x["collision_rate_cvae"] for x in every])),
