@@ -98,3 +98,18 @@ def test_the_stream_window_carries_the_reported_position_std():
                                 length=4.5, width=1.8, covariance=cov))
     w = buf.window(1, 2)
     assert abs(float(w.arrays["ego_pos_std"][0]) - 0.1) < 1e-12 and float(w.arrays["pred_pos_std"][0]) == 0.0
+
+
+def test_the_buffer_forgets_tracks_it_no_longer_sees():
+    """New surrounding ids all the time: the buffer holds only the recently seen ones."""
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import FORGET_S, ObservationBuffer
+
+    buf = ObservationBuffer()
+    for k in range(500):
+        t = 0.2 * k
+        for tid in (1, 2, 1000 + k):  # ego, pred, and a vehicle seen once
+            assert buf.add(Observation(t=t, track_id=tid, x=float(tid % 50), y=0.2 * k, vx=1.0, vy=0.0, heading=0.0,
+                                       length=4.5, width=1.8)) is None
+    assert len(buf.tracks) <= 2 + FORGET_S / 0.2 + 1
+    assert {1, 2} <= set(buf.tracks) and buf.window(1, 2) is not None

@@ -438,3 +438,72 @@ def test_a_zero_weight_kernel_next_to_the_observation_does_not_give_nan():
     alone = LearnedDensity(np.array([[[0.1, 0.0]]]), np.array([1.0]), 0.002)
     v = d.logpdf_xy(0, np.zeros((1, 2)))
     assert np.isfinite(v).all() and v[0] == pytest.approx(alone.logpdf_xy(0, np.zeros((1, 2)))[0], rel=1e-12)
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_filter_saved_mid_stream_continues_bit_identically(ft_files, ft_routes, how):
+    """Pickle (or deep-copy) a filter after two steps of a stream: the copy and the original
+    give bitwise the same next steps (generators, regime posterior, warm starts and the OSQP
+    solvers, rebuilt on unpickle, all carried)."""
+    import copy
+    import pickle
+
+    from particlepred.scenes.build import build_scenes
+
+    scenes = build_scenes(ft_files[:1], ft_routes)
+    ws = scenes.pair_windows(scenes.pair_keys()[0])[:5]
+    H = scenes.n_hist
+    f = PredictionFilter.from_pretrained(n_particles=200, seed=4)
+    for w in ws[:2]:
+        f.step(scenes, w, ego_plan=scenes.ego_xy[w, H:])
+    g = pickle.loads(pickle.dumps(f)) if how == "pickle" else copy.deepcopy(f)
+    for w in ws[2:]:
+        a = f.step(scenes, w, ego_plan=scenes.ego_xy[w, H:])
+        b = g.step(scenes, w, ego_plan=scenes.ego_xy[w, H:])
+        np.testing.assert_array_equal(a.pred_xy, b.pred_xy)
+        assert a.rho_mean == b.rho_mean and a.log_evidence == b.log_evidence
+
+
+def test_from_pretrained_loads_the_shipped_defaults_and_refuses_a_mismatch(tmp_path):
+    import particlepred as pp
+    from particlepred.errors import DataError
+    from particlepred.resources import models_dir
+
+    f = pp.PredictionFilter.from_pretrained(horizon=3.0, n_particles=50)
+    assert f.predictor.n_future == 15 and f.predictor.noise_prior is not None and f.predictor.calibration is not None
+    with pytest.raises(DataError, match="not both 1 s"):
+        pp.PredictionFilter.from_pretrained(horizon=1.0, cost=models_dir() / "irl-ft-3s" / "cost.json")
+    with pytest.raises(ValueError, match="horizon"):
+        pp.PredictionFilter.from_pretrained(horizon=2.0)
+
+
+def test_a_tracker_stream_pickled_mid_way_continues_bit_identically(ft_files, ft_routes):
+    """The same through ``update(z)``: the buffer's histories travel with the checkpoint."""
+    import pickle
+
+    from particlepred.adapters import Observation
+    from particlepred.scenes.build import build_scenes
+
+    scenes = build_scenes(ft_files[:1], ft_routes)
+    key = scenes.pair_keys()[0]
+    ws = scenes.pair_windows(key)
+    H = scenes.n_hist
+    a = scenes.arrays
+
+    def z(k):  # the recorded ego and pred at step k of the pair's windows (its first history, then on)
+        w, i = (ws[0], k) if k < H else (ws[k - H + 1], H - 1)
+        return [Observation(t=0.2 * k, track_id=int(key[j + 1]), x=float(a[f"{r}_xy"][w, i, 0]), y=float(a[f"{r}_xy"][w, i, 1]),
+                            vx=float(a[f"{r}_v"][w, i, 0]), vy=float(a[f"{r}_v"][w, i, 1]), heading=float(a[f"{r}_psi"][w, i]),
+                            length=float(a[f"{r}_dims"][w, 0]), width=float(a[f"{r}_dims"][w, 1]), covariance=np.eye(2) * 1e-4)
+                for j, r in enumerate(("ego", "pred"))]
+
+    f = PredictionFilter.from_pretrained(n_particles=200, seed=1).track(int(key[1]), int(key[2]))
+    n = min(len(ws) + H - 1, H + 4)
+    for k in range(H + 1):
+        f.update(z(k))
+    g = pickle.loads(pickle.dumps(f))
+    for k in range(H + 1, n):
+        ra, rb = f.update(z(k)), g.update(z(k))
+        assert ra is not None and rb is not None
+        np.testing.assert_array_equal(ra.pred_xy, rb.pred_xy)
+        assert ra.rho_mean == rb.rho_mean

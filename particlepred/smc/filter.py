@@ -147,6 +147,62 @@ class PredictionFilter:
         self._stepped = None  # the pair's observation times at the last update step
         self.flags = deque(maxlen=1000)  # what was dropped or replaced (observations, plans), with why
 
+    @classmethod
+    def from_pretrained(cls, scenario="DR_USA_Roundabout_FT", horizon=1.0, n_particles=1000, seed=0, model=None,
+                        cost=None, routes=None, **kw):
+        """A filter with the shipped artifacts of a scenario and horizon: the route set
+        (``models/refpaths/<scenario>.npz``), the default CVAE (``models/cvae-ft-1s`` or
+        ``-3s``: noise-aware and calibrated) and the IRL cost (``models/irl-ft`` or ``irl-ft-3s``).
+
+        Parameters
+        ----------
+        scenario : str
+        horizon : {1.0, 3.0}
+            Seconds.
+        n_particles, seed : int
+        model, cost, routes : path, optional
+            Override the CVAE folder, the cost file or the route set.
+        **kw
+            Passed to the constructor.
+
+        Examples
+        --------
+        >>> f = PredictionFilter.from_pretrained(n_particles=100, seed=0)
+        >>> f.predictor.n_future, f.cost_model.n_steps
+        (5, 5)
+        """
+        from particlepred.errors import DataError
+        from particlepred.geometry.routeset import RouteSet
+        from particlepred.learning.predictor import CVAEPredictor
+        from particlepred.planning.costmodel import CostModel
+        from particlepred.resources import models_dir, routeset_path
+
+        if horizon not in (1.0, 3.0):
+            raise ValueError(f"horizon must be 1.0 or 3.0 s, got {horizon!r}")
+        tag = f"{horizon:g}s"
+        model = models_dir() / f"cvae-ft-{tag}" if model is None else model
+        cost = models_dir() / ("irl-ft" if horizon == 1.0 else "irl-ft-3s") / "cost.json" if cost is None else cost
+        routes = routeset_path(scenario) if routes is None else routes
+        rs = RouteSet.load(routes)
+        if rs.scenario != scenario:
+            raise DataError(f"{routes}: route set is for {rs.scenario!r}, not {scenario!r}")
+        pred, cm = CVAEPredictor.load(model), CostModel.load(cost)
+        if pred.n_future != round(horizon / DT) or cm.n_steps != pred.n_future:
+            raise DataError(f"{model} and {cost}: not both {horizon:g} s (the model predicts "
+                            f"{pred.n_future * DT:g} s, the cost plans {cm.n_steps * DT:g} s)")
+        return cls(pred, cm, rs, n_particles=n_particles, seed=seed, **kw)
+
+    def __getstate__(self):
+        # torch generators pickle, but only as their state: keep it explicit and portable
+        state = dict(self.__dict__)
+        state["torch_generator"] = self.torch_generator.get_state()
+        return state
+
+    def __setstate__(self, state):
+        gen = torch.Generator()
+        gen.set_state(state.pop("torch_generator"))
+        self.__dict__.update(state, torch_generator=gen)
+
     def reseed(self, seed):
         """Restart the filter's numpy and torch generators from ``seed`` (common random numbers)."""
         self.rng = np.random.default_rng(seed)

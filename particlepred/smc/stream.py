@@ -16,6 +16,7 @@ import numpy as np
 from particlepred.scenes.dataset import KEYS, OPTIONAL, SceneSet
 
 DT = 0.2
+FORGET_S = 2.0  # s: a track unseen this long is dropped from the buffer
 
 
 class ObservationBuffer:
@@ -27,17 +28,27 @@ class ObservationBuffer:
         History points per window (6 = 1 s at 5 Hz, t0 included).
     n_surr, surr_radius_m : int, float
         Surrounding vehicles kept per window, nearest first, within this distance of ego or pred.
+    forget_s : float
+        A track whose last observation is this much older than the newest one is dropped.
     """
 
-    def __init__(self, n_hist=6, n_surr=6, surr_radius_m=30.0, scenario="stream", routes=()):
-        self.n_hist, self.n_surr, self.surr_radius_m = n_hist, n_surr, surr_radius_m
+    def __init__(self, n_hist=6, n_surr=6, surr_radius_m=30.0, scenario="stream", routes=(), forget_s=FORGET_S):
+        self.n_hist, self.n_surr, self.surr_radius_m, self.forget_s = n_hist, n_surr, surr_radius_m, forget_s
         self.tracks = {}
+        self.latest = -np.inf  # the newest observation time seen
         self.meta = {"scenario": scenario, "files": ["stream"], "routes": list(routes),
                      "criteria": {"n_hist": n_hist, "n_future": 0, "dt": DT}}
 
     def add(self, ob):
         """Append an observation; returns None, or why it was dropped."""
         problem = ob.problem()
+        if problem is None and ob.t > self.latest:
+            self.latest = ob.t
+            # a track not seen for forget_s is gone: without this the buffer keeps every id it
+            # has ever seen, and window() slows down with them
+            stale = [tid for tid, buf in self.tracks.items() if buf and buf[-1].t < self.latest - self.forget_s]
+            for tid in stale:
+                del self.tracks[tid]
         if problem is None:
             buf = self.tracks.setdefault(ob.track_id, deque(maxlen=self.n_hist))
             if buf and ob.t <= buf[-1].t:
