@@ -179,8 +179,11 @@ def test_odd_observations_are_flagged_and_the_stream_carries_on():
     assert "not after" in buf.add(Observation(0.0, 1, 0.1, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0))
     assert buf.add(Observation(0.2, 1, 0.2, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None
     assert len(buf.tracks[1]) == 2
-    # a gap restarts the history instead of pretending the points are 0.2 s apart
-    assert buf.add(Observation(1.0, 1, 1.0, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None and len(buf.tracks[1]) == 1
+    # a gap is not interpolated across: the history restarts until it again covers one second
+    for t in (1.0, 1.2, 1.4, 1.6, 1.8):
+        assert buf.add(Observation(t, 1, t, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None
+        assert not buf.ready(1)
+    assert buf.add(Observation(2.0, 1, 2.0, 0.0, 1.0, 0.0, 0.0, 4.0, 2.0)) is None and buf.ready(1)
 
 
 @pytest.mark.parametrize("follow", ["rational", "learned"])
@@ -507,3 +510,62 @@ def test_a_tracker_stream_pickled_mid_way_continues_bit_identically(ft_files, ft
         assert ra is not None and rb is not None
         np.testing.assert_array_equal(ra.pred_xy, rb.pred_xy)
         assert ra.rho_mean == rb.rho_mean
+
+
+def _recorded_stream(ego, pred, period_ms, jitter_ms=0.0, seed=0):
+    """The embedded recording 033's rows as Observations every ``period_ms`` (a multiple of its
+    100 ms, or 33 for a 30 Hz feed interpolated from it), with timestamps jittered by up to
+    ``jitter_ms``; each time step's list holds every vehicle seen then."""
+    import csv
+
+    from particlepred.adapters import Observation
+    from particlepred.resources import data_dir
+
+    path = data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv"
+    tracks = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            tracks.setdefault(int(r["track_id"]), []).append(r)
+    keep = {k: v for k, v in tracks.items() if k in (ego, pred)}
+    t0 = max(int(v[0]["timestamp_ms"]) for v in keep.values())
+    t0 += (-t0) % 200  # start both on the 5 Hz grid
+    t1 = min(int(v[-1]["timestamp_ms"]) for v in keep.values())
+    rng = np.random.default_rng(seed)
+    out = []
+    for t_ms in np.arange(t0, t1 + 1, period_ms):
+        z = []
+        for tid, rows in keep.items():
+            ts = np.array([int(r["timestamp_ms"]) for r in rows])
+            f = {k: np.interp(t_ms, ts, [float(r[k]) for r in rows]) for k in ("x", "y", "vx", "vy", "psi_rad")}
+            t = t_ms / 1000.0 + (rng.uniform(-jitter_ms, jitter_ms) / 1000.0 if jitter_ms else 0.0)
+            z.append(Observation(t=t, track_id=tid, x=f["x"], y=f["y"], vx=f["vx"], vy=f["vy"], heading=f["psi_rad"],
+                                 length=float(rows[0]["length"]), width=float(rows[0]["width"])))
+        out.append((t_ms, z))
+    return out
+
+
+def test_a_10_hz_stream_predicts_as_the_5_hz_one_and_jitter_or_30_hz_keep_rho_learning():
+    """The buffer puts any rate on the model's grid: at the common times a 10 Hz feed gives the
+    5 Hz feed's predictions (mean within 5 cm, rho within 0.02); with timestamps jittered by
+    +-10 ms, and at 30 Hz, the filter still steps every 0.2 s and keeps updating rho."""
+    ego, pred = 60, 63  # the demo's pair
+    runs = {}
+    for name, period, jitter in (("5hz", 200, 0.0), ("10hz", 100, 0.0), ("jitter", 200, 10.0), ("30hz", 33, 0.0)):
+        f = PredictionFilter.from_pretrained(n_particles=200, seed=3).track(ego, pred)
+        res = {}
+        for t_ms, z in _recorded_stream(ego, pred, period, jitter):
+            r = f.update(z)
+            if r is not None:
+                res[t_ms] = r
+        runs[name] = res
+    common = sorted(set(runs["5hz"]) & set(runs["10hz"]))
+    assert len(common) >= 10 and len(common) == len(runs["5hz"])
+    for t in common:
+        a, b = runs["5hz"][t], runs["10hz"][t]
+        assert np.hypot(*(a.pred_xy.mean(0) - b.pred_xy.mean(0)).T).max() < 0.05 and abs(a.rho_mean - b.rho_mean) < 0.02
+    for name in ("jitter", "30hz"):
+        steps = runs[name]
+        assert len(steps) >= 0.9 * len(runs["5hz"]), name
+        gaps = np.diff(sorted(steps)) / 1000.0
+        assert np.all(np.abs(gaps - 0.2) < 0.05), (name, gaps)
+        assert np.mean([r.ratio_updated for r in list(steps.values())[1:]]) > 0.9, name

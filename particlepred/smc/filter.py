@@ -36,7 +36,9 @@ from particlepred.geometry.heading import path_heading
 from particlepred.smc.model import PairModel
 from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
-from particlepred.smc.stream import DT
+from particlepred.smc.stream import DT, TIME_TOL_S
+
+MAX_SCORE_LAG_S = 0.1  # s: a step later than DT + this after the last one scores no evidence (a gap)
 
 
 @dataclass
@@ -225,11 +227,16 @@ class PredictionFilter:
         self.ratio.reset()
 
     def update(self, z, ego_plan=None):
-        """filterpy's ``update(z)``: take this time step's observations and step.
+        """filterpy's ``update(z)``: take this time's observations and step.
 
-        A step runs once both vehicles of the pair have a full history ending at the same,
-        new time. After a gap (no step 0.2 s before) ρ is not updated, since the last prediction
-        was not for this time.
+        Observations come at any rate and timing (10 Hz, 30 Hz, jittered, with drops): the
+        buffer interpolates each track onto the model's 5 Hz grid
+        (:mod:`~particlepred.smc.stream`). A step runs once the newest time both vehicles are
+        observed at, t, is a model step (0.2 s, within 20 ms) after the last step and both
+        histories cover the second before t; the prediction is for the horizon after t. The new
+        evidence for ρ is the pred's position interpolated at the last prediction's first step
+        (scored once per model step, whatever the tracker's rate); after a longer gap ρ is not
+        updated, and that is flagged.
 
         Parameters
         ----------
@@ -253,25 +260,37 @@ class PredictionFilter:
             problem = self.buffer.add(ob)
             if problem is not None:
                 self.flags.append(problem)
-        window = self.buffer.window(*self.pair)
-        if window is None:
+        t_e, t_p = (self.buffer.last_time(i) for i in self.pair)
+        if t_e is None or t_p is None:
             return None
-        t_ego, t_pred = (self.buffer.tracks[i][-1].t for i in self.pair)
-        if abs(t_ego - t_pred) > 1e-6:  # the two histories must end at the same time
-            self.flags.append(f"pair {self.pair}: ego observed at t={t_ego}, pred at t={t_pred}; waiting for both")
+        t = min(t_e, t_p)  # the newest time both vehicles are observed at (or after)
+        if self._stepped is not None and t < self._stepped + DT - TIME_TOL_S:
+            # not yet the next model step: a faster tracker's frame, or one vehicle still to come
+            if max(t_e, t_p) >= self._stepped + DT - TIME_TOL_S:
+                self.flags.append(f"pair {self.pair}: ego observed at t={t_e}, pred at t={t_p}; waiting for both")
+            elif t <= self._stepped + 1e-9:
+                self.flags.append(f"no new observation of the pair {self.pair} after t={self._stepped}")
             return None
-        if self._stepped is not None and t_pred <= self._stepped + 1e-6:
-            # nothing new of the pair: stepping again would count the same observation twice
-            self.flags.append(f"no new observation of the pair {self.pair} after t={self._stepped}")
+        window = self.buffer.window(*self.pair, t=t)
+        if window is None:  # a history does not cover the last second yet (a start, or a gap)
             return None
-        if self._stepped is not None and abs(t_pred - self._stepped - DT) > 1e-6:
-            self._previous = None  # a gap: the last step's prediction is not for this time
-        cov = self.buffer.tracks[self.pair[1]][-1].covariance
+        obs, cov = None, self.buffer.tracks[self.pair[1]][-1].covariance
+        if self._stepped is not None:
+            if t - self._stepped <= DT + MAX_SCORE_LAG_S:
+                # the pred where the last prediction's first step was: interpolated at that time,
+                # however the tracker's frames fell around it
+                got = self.buffer.position_at(self.pair[1], self._stepped + DT)
+                if got is not None:
+                    obs, cov = got
+            else:
+                self.flags.append(f"pair {self.pair}: {t - self._stepped:.2f} s since the last step; rho not updated")
+        if obs is None:
+            self._previous = None  # nothing observed at the last prediction's time: no evidence to score
         if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
-            self.flags.append(f"pred {self.pair[1]} at t={t_pred}: covariance is not a finite 2x2 matrix, ignored")
+            self.flags.append(f"pred {self.pair[1]} at t={t_p}: covariance is not a finite 2x2 matrix, ignored")
             cov = None
-        self.last = self.step(window, 0, ego_plan, obs_cov=cov)
-        self._stepped = t_pred  # only once the step ran: a refused plan leaves the stream where it was
+        self.last = self.step(window, 0, ego_plan, obs_cov=cov, obs_xy=obs)
+        self._stepped = t  # only once the step ran: a refused plan leaves the stream where it was
         return self.last
 
     def predict(self):
@@ -280,11 +299,13 @@ class PredictionFilter:
         the new observation's history), so this only reads it."""
         return None if self.last is None else self.last.pred_xy
 
-    def step(self, scenes, w, ego_plan=None, obs_cov=None):
+    def step(self, scenes, w, ego_plan=None, obs_cov=None, obs_xy=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
 
         ``obs_cov`` (2, 2), the pred's position covariance from its tracker, is added when the
-        new observation is scored (:meth:`update` passes the Observation's own).
+        new observation is scored (:meth:`update` passes the Observation's own). ``obs_xy`` (2,)
+        is the pred's position at the last prediction's first step (default: the window's last
+        history point; :meth:`update` passes it interpolated at that time).
         """
         tick = [time.perf_counter()]
 
@@ -304,7 +325,7 @@ class PredictionFilter:
             raise ValueError(f"window {w}: non-finite {', '.join(odd)} in the history; nothing was stepped")
         if bad_plan:
             self.flags.append("ego_plan has NaN or inf: the ego's predicted marginal stands in")
-        obs = one.arrays["pred_xy"][0, H - 1]
+        obs = one.arrays["pred_xy"][0, H - 1] if obs_xy is None else np.asarray(obs_xy, dtype=np.float64)
         updated, log_l = False, (float("nan"), float("nan"))
         if self._previous is not None and np.isfinite(obs).all():
             log_l = m.score(self._previous, obs, obs_cov)

@@ -1,10 +1,16 @@
 """From a stream of :class:`~particlepred.adapters.Observation` to the filter's scene windows.
 
-:class:`ObservationBuffer` keeps the last second of every track (6 points at 5 Hz) and builds
-the one-window :class:`~particlepred.scenes.dataset.SceneSet` the filter steps on: ego and pred
-histories, the surrounding vehicles' histories, sizes. It never raises on an odd observation:
-:meth:`ObservationBuffer.add` returns the problem (NaN, a size <= 0, time going backwards) and
-drops that observation, so the stream carries on.
+:class:`ObservationBuffer` keeps the recent raw observations of every track, at whatever rate
+and timing the tracker delivers them (10 Hz, 30 Hz, jittered, with drops), and builds the
+one-window :class:`~particlepred.scenes.dataset.SceneSet` the filter steps on by interpolating
+each track onto the model's 5 Hz grid ending at a given time: ego and pred histories, the
+surrounding vehicles' histories, sizes, and the reported position std. A grid point needs two
+observations that bracket it at most :data:`MAX_GAP_S` apart (or one within
+:data:`TIME_TOL_S`); a longer gap therefore restarts the history until it again covers 1 s.
+Positions and velocities are interpolated linearly, headings along the shorter arc.
+
+It never raises on an odd observation: :meth:`ObservationBuffer.add` returns the problem (NaN, a
+size <= 0, time not after the track's last) and drops that observation, so the stream carries on.
 """
 
 from __future__ import annotations
@@ -17,6 +23,9 @@ from particlepred.scenes.dataset import KEYS, OPTIONAL, SceneSet
 
 DT = 0.2
 FORGET_S = 2.0  # s: a track unseen this long is dropped from the buffer
+MAX_GAP_S = 0.5  # s: two observations further apart than this are not interpolated between
+TIME_TOL_S = 0.02  # s: an observation this close to a grid time stands for it (jitter, float times)
+KEEP_S = 1.6  # s of raw observations kept per track: the 1 s grid plus room for a gap at its start
 
 
 class ObservationBuffer:
@@ -50,50 +59,102 @@ class ObservationBuffer:
             for tid in stale:
                 del self.tracks[tid]
         if problem is None:
-            buf = self.tracks.setdefault(ob.track_id, deque(maxlen=self.n_hist))
+            buf = self.tracks.setdefault(ob.track_id, deque())
             if buf and ob.t <= buf[-1].t:
                 problem = f"time {ob.t} is not after {buf[-1].t}"
-            elif buf and abs(ob.t - buf[-1].t - DT) > 0.05:
-                buf.clear()  # a gap: the history restarts, it is not interpolated
-                buf.append(ob)
             else:
                 buf.append(ob)
+                while buf and buf[0].t < ob.t - KEEP_S:
+                    buf.popleft()
         return None if problem is None else f"track {ob.track_id} at t={ob.t}: {problem}"
 
-    def ready(self, track_id):
-        return len(self.tracks.get(track_id, ())) == self.n_hist
+    def grid(self, t):
+        """The history's grid times ending at ``t`` (n_hist,), oldest first."""
+        return t - DT * np.arange(self.n_hist - 1, -1, -1)
 
-    def window(self, ego_id, pred_id):
-        """The one-window SceneSet of the pair, or None until both have a full history."""
-        if not (self.ready(ego_id) and self.ready(pred_id)):
+    def last_time(self, track_id):
+        buf = self.tracks.get(track_id)
+        return buf[-1].t if buf else None
+
+    def _at(self, track_id, times, partial=False):
+        """The track interpolated at ``times``: (xy, v, psi, observations used), or None where a
+        time is not covered (see the module docstring); with ``partial`` the uncovered times are
+        NaN instead (None only for an unknown track)."""
+        obs = self.tracks.get(track_id)
+        if not obs:
             return None
+        ts = np.fromiter((o.t for o in obs), np.float64, len(obs))
+        vals = np.array([(o.x, o.y, o.vx, o.vy) for o in obs])
+        psi = np.fromiter((o.heading for o in obs), np.float64, len(obs))
+        out, out_psi, used = np.full((len(times), 4), np.nan), np.full(len(times), np.nan), set()
+        for k, tau in enumerate(times):
+            j = int(np.argmin(np.abs(ts - tau)))
+            if abs(ts[j] - tau) <= TIME_TOL_S:  # an observation at (about) this time: itself
+                out[k], out_psi[k] = vals[j], psi[j]
+                used.add(j)
+                continue
+            i = int(np.searchsorted(ts, tau)) - 1
+            if i < 0 or i + 1 >= len(ts) or ts[i + 1] - ts[i] > MAX_GAP_S:
+                if partial:
+                    continue
+                return None
+            f = (tau - ts[i]) / (ts[i + 1] - ts[i])
+            out[k] = vals[i] + f * (vals[i + 1] - vals[i])
+            out_psi[k] = psi[i] + f * np.angle(np.exp(1j * (psi[i + 1] - psi[i])))
+            used.update((i, i + 1))
+        return out[:, :2], out[:, 2:], out_psi, [obs[j] for j in sorted(used)]
+
+    def position_at(self, track_id, t):
+        """The track's position at ``t`` (2,) and the nearest observation's covariance, or None."""
+        got = self._at(track_id, np.array([t]))
+        if got is None:
+            return None
+        near = min(got[3], key=lambda o: abs(o.t - t))
+        return got[0][0], near.covariance
+
+    def ready(self, track_id, t=None):
+        """Whether the track's history covers the grid ending at ``t`` (default: its last time)."""
+        t = self.last_time(track_id) if t is None else t
+        return t is not None and self._at(track_id, self.grid(t)) is not None
+
+    def window(self, ego_id, pred_id, t=None):
+        """The one-window SceneSet of the pair on the grid ending at ``t`` (default: the older
+        of the two tracks' last times), or None until both histories cover it."""
+        if t is None:
+            t_e, t_p = self.last_time(ego_id), self.last_time(pred_id)
+            if t_e is None or t_p is None:
+                return None
+            t = min(t_e, t_p)
         H, K = self.n_hist, self.n_surr
+        times = self.grid(t)
+        got = {"ego": self._at(ego_id, times), "pred": self._at(pred_id, times)}
+        if got["ego"] is None or got["pred"] is None:
+            return None
         a = {}
         for role, tid in (("ego", ego_id), ("pred", pred_id)):
-            obs = self.tracks[tid]
-            a[f"{role}_xy"] = np.array([[o.x, o.y] for o in obs])[None]
-            a[f"{role}_v"] = np.array([[o.vx, o.vy] for o in obs])[None]
-            a[f"{role}_psi"] = np.array([o.heading for o in obs])[None]
-            a[f"{role}_dims"] = np.array([[obs[-1].length, obs[-1].width]])
-            a[f"{role}_pos_std"] = np.array([_pos_std(obs)])
+            xy, v, psi, used = got[role]
+            last = self.tracks[tid][-1]
+            a[f"{role}_xy"], a[f"{role}_v"], a[f"{role}_psi"] = xy[None], v[None], psi[None]
+            a[f"{role}_dims"] = np.array([[last.length, last.width]])
+            a[f"{role}_pos_std"] = np.array([_pos_std(used)])
         now = {r: a[f"{r}_xy"][0, -1] for r in ("ego", "pred")}
-        t0 = self.tracks[ego_id][-1].t
+        t0 = t
         near = []
         for tid, obs in self.tracks.items():
-            if tid in (ego_id, pred_id) or abs(obs[-1].t - t0) > 1e-6:
+            if tid in (ego_id, pred_id) or abs(obs[-1].t - t0) > MAX_GAP_S:
                 continue
-            dist = min(np.hypot(*(np.array([obs[-1].x, obs[-1].y]) - now[r])) for r in now)
+            at = self._at(tid, times, partial=True)  # a neighbour's history as far back as it is covered
+            if at is None or not np.isfinite(at[0][-1]).all():
+                continue
+            dist = min(np.hypot(*(at[0][-1] - now[r])) for r in now)
             if dist <= self.surr_radius_m:
-                near.append((dist, tid))
+                near.append((dist, tid, at))
         sxy = np.full((1, K, H, 2), np.nan)
         spsi = np.full((1, K, H), np.nan)
         sdims = np.full((1, K, 2), np.nan)
-        for k, (_, tid) in enumerate(sorted(near)[:K]):
-            obs = list(self.tracks[tid])
-            m = len(obs)
-            sxy[0, k, H - m :] = [[o.x, o.y] for o in obs]
-            spsi[0, k, H - m :] = [o.heading for o in obs]
-            sdims[0, k] = (obs[-1].length, obs[-1].width)
+        for k, (_, tid, at) in enumerate(sorted(near, key=lambda n: n[0])[:K]):
+            sxy[0, k], spsi[0, k] = at[0], at[2]
+            sdims[0, k] = (self.tracks[tid][-1].length, self.tracks[tid][-1].width)
         a.update(surr_xy=sxy, surr_psi=spsi, surr_dims=sdims)
         # Fields only a recorded future could fill stay neutral: nothing at inference reads them.
         zeros = {"file": 0, "ego_id": ego_id, "pred_id": pred_id, "t0": int(round(t0 * 10)), "ego_route": 0,
