@@ -569,3 +569,23 @@ def test_a_10_hz_stream_predicts_as_the_5_hz_one_and_jitter_or_30_hz_keep_rho_le
         gaps = np.diff(sorted(steps)) / 1000.0
         assert np.all(np.abs(gaps - 0.2) < 0.05), (name, gaps)
         assert np.mean([r.ratio_updated for r in list(steps.values())[1:]]) > 0.9, name
+
+
+def test_string_track_ids_stream_as_integer_ones_do():
+    import dataclasses
+
+    ego, pred = 60, 63
+    stream = _recorded_stream(ego, pred, 200)[:9]
+    f = PredictionFilter.from_pretrained(n_particles=100, seed=2).track(ego, pred)
+    g = PredictionFilter.from_pretrained(n_particles=100, seed=2).track(f"car-{ego}", f"car-{pred}")
+    n = 0
+    for _, z in stream:
+        a = f.update(z)
+        b = g.update([dataclasses.replace(o, track_id=f"car-{o.track_id}") for o in z])
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_array_equal(a.pred_xy, b.pred_xy)
+            n += 1
+    assert n >= 3
+    with pytest.raises(TypeError):
+        g.track(["not", "hashable"], pred)

@@ -68,6 +68,17 @@ class StepResult:
     rho_posterior: np.ndarray = None  # p(rho) on the regime posterior's grid (G,), a copy
 
 
+def _track_key(tid):
+    """A track id as the buffer keys it: integers (numpy's too) as int, anything else hashable
+    (a tracker's string or UUID ids) as it is."""
+    import numbers
+
+    if isinstance(tid, numbers.Integral):
+        return int(tid)
+    hash(tid)  # a TypeError here names an id that cannot key a track
+    return tid
+
+
 class PredictionFilter:
     """The prediction filter of the paper, one step per model step (0.2 s).
 
@@ -215,7 +226,7 @@ class PredictionFilter:
         """Choose the pair that :meth:`update` predicts (and optionally a shared buffer)."""
         from particlepred.smc.stream import ObservationBuffer
 
-        self.pair = (int(ego_id), int(pred_id))
+        self.pair = tuple(_track_key(i) for i in (ego_id, pred_id))
         self.buffer = ObservationBuffer() if buffer is None else buffer
         self.reset()
         return self

@@ -59,7 +59,7 @@ class ObservationBuffer:
             for tid in stale:
                 del self.tracks[tid]
         if problem is None:
-            buf = self.tracks.setdefault(ob.track_id, deque())
+            buf = self.tracks.setdefault(_key(ob.track_id), deque())
             if buf and ob.t <= buf[-1].t:
                 problem = f"time {ob.t} is not after {buf[-1].t}"
             else:
@@ -73,14 +73,14 @@ class ObservationBuffer:
         return t - DT * np.arange(self.n_hist - 1, -1, -1)
 
     def last_time(self, track_id):
-        buf = self.tracks.get(track_id)
+        buf = self.tracks.get(_key(track_id))
         return buf[-1].t if buf else None
 
     def _at(self, track_id, times, partial=False):
         """The track interpolated at ``times``: (xy, v, psi, observations used), or None where a
         time is not covered (see the module docstring); with ``partial`` the uncovered times are
         NaN instead (None only for an unknown track)."""
-        obs = self.tracks.get(track_id)
+        obs = self.tracks.get(_key(track_id))
         if not obs:
             return None
         ts = np.fromiter((o.t for o in obs), np.float64, len(obs))
@@ -133,7 +133,7 @@ class ObservationBuffer:
         a = {}
         for role, tid in (("ego", ego_id), ("pred", pred_id)):
             xy, v, psi, used = got[role]
-            last = self.tracks[tid][-1]
+            last = self.tracks[_key(tid)][-1]
             a[f"{role}_xy"], a[f"{role}_v"], a[f"{role}_psi"] = xy[None], v[None], psi[None]
             a[f"{role}_dims"] = np.array([[last.length, last.width]])
             a[f"{role}_pos_std"] = np.array([_pos_std(used)])
@@ -141,7 +141,7 @@ class ObservationBuffer:
         t0 = t
         near = []
         for tid, obs in self.tracks.items():
-            if tid in (ego_id, pred_id) or abs(obs[-1].t - t0) > MAX_GAP_S:
+            if tid in (_key(ego_id), _key(pred_id)) or abs(obs[-1].t - t0) > MAX_GAP_S:
                 continue
             at = self._at(tid, times, partial=True)  # a neighbour's history as far back as it is covered
             if at is None or not np.isfinite(at[0][-1]).all():
@@ -157,7 +157,7 @@ class ObservationBuffer:
             sdims[0, k] = (self.tracks[tid][-1].length, self.tracks[tid][-1].width)
         a.update(surr_xy=sxy, surr_psi=spsi, surr_dims=sdims)
         # Fields only a recorded future could fill stay neutral: nothing at inference reads them.
-        zeros = {"file": 0, "ego_id": ego_id, "pred_id": pred_id, "t0": int(round(t0 * 10)), "ego_route": 0,
+        zeros = {"file": 0, "ego_id": _numeric(ego_id), "pred_id": _numeric(pred_id), "t0": int(round(t0 * 10)), "ego_route": 0,
                  "pred_route": 0, "s0_ego": 0.0, "s0_pred": 0.0, "t_ego": np.nan, "t_pred": np.nan}
         for k, v in zeros.items():
             a[k] = np.array([v])
@@ -166,6 +166,18 @@ class ObservationBuffer:
         a["ego_sd"] = a["pred_sd"] = np.full((1, H, 2), np.nan)
         assert set(a) == set(KEYS) | set(OPTIONAL)
         return SceneSet(a, self.meta)
+
+
+def _key(tid):
+    """Integer ids (numpy's too) as int, so 7 and np.int64(7) are one track; others as they are."""
+    import numbers
+
+    return int(tid) if isinstance(tid, numbers.Integral) else tid
+
+
+def _numeric(tid):
+    """The id for the scene arrays' integer id fields (-1 for a non-integer id)."""
+    return _key(tid) if isinstance(_key(tid), int) else -1
 
 
 def _pos_std(obs):
