@@ -113,3 +113,37 @@ def test_the_buffer_forgets_tracks_it_no_longer_sees():
                                        length=4.5, width=1.8)) is None
     assert len(buf.tracks) <= 2 + FORGET_S / 0.2 + 1
     assert {1, 2} <= set(buf.tracks) and buf.window(1, 2) is not None
+
+
+def test_stone_soup_tracks_become_observations_and_predictions_particle_states():
+    """Real Stone Soup types: a track of GaussianStates with its metadata gives an Observation
+    (position, velocity, the position block of covar, the size; a missing size is flagged), in
+    the CV and the CA layouts; a result becomes one ParticleState per future step."""
+    import datetime
+
+    pytest.importorskip("stonesoup")
+    from stonesoup.types.state import GaussianState
+    from stonesoup.types.track import Track
+
+    from particlepred.adapters.stonesoup import observations, particle_states, to_seconds
+
+    t0 = datetime.datetime(2024, 5, 1, 12, 0, 0)
+    cv = Track(id="ego", states=[GaussianState([[1.0], [2.0], [3.0], [0.0]], np.diag([0.04, 1.0, 0.09, 1.0]), timestamp=t0)])
+    cv.metadata.update(length=4.4, width=1.9)
+    ca = Track(id="pred", states=[GaussianState([[5.0], [0.0], [0.0], [6.0], [0.1], [0.0]], np.eye(6) * 0.01,
+                                                timestamp=t0 + datetime.timedelta(seconds=0.2))])
+    flags = []
+    a, b = observations({"e": cv, "p": ca}, flags=flags)
+    assert (a.track_id, a.x, a.y, a.vx, a.length, a.width) == ("e", 1.0, 3.0, 2.0, 4.4, 1.9)
+    np.testing.assert_allclose(a.covariance, np.diag([0.04, 0.09]))
+    assert (b.x, b.y, b.vx, b.vy) == (5.0, 6.0, 0.0, 0.1) and b.t - a.t == pytest.approx(0.2)
+    assert len(flags) == 2 and all("'p'" in f for f in flags)  # length and width assumed
+    assert a.problem() is None and b.problem() is None and a.t == to_seconds(t0)
+    assert observations([cv], timestamp=t0 - datetime.timedelta(seconds=1)) == []  # no state yet then
+
+    class R:
+        pred_xy = np.random.default_rng(0).normal(size=(50, 5, 2))
+
+    ps = particle_states(R(), t0)
+    assert len(ps) == 5 and ps[0].state_vector.shape == (2, 50) and ps[-1].timestamp == t0 + datetime.timedelta(seconds=1.0)
+    np.testing.assert_allclose(np.asarray(ps[2].mean).ravel(), R.pred_xy[:, 2].mean(0))
