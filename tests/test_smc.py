@@ -157,10 +157,10 @@ def test_streaming_observations_match_the_scene_window(stream, ft_routes, ft_fil
     r2 = f2.track(int(a["ego_id"][w]), int(a["pred_id"][w]), buffer=buf).update([], ego_plan=plan)
     np.testing.assert_allclose(r1.pred_xy, r2.pred_xy, atol=1e-9)
     np.testing.assert_allclose(r1.pred_xy, r3.pred_xy, atol=1e-9)
-    assert f2.predict() is r2.pred_xy and f3.predict() is r3.pred_xy
+    assert f2.predict() is r2 and f3.predict() is r3
     # an odd observation is flagged and dropped, and the next step still runs
     bad = Observation(t + 0.2, int(a["pred_id"][w]), float("nan"), 0.0, 0.0, 0.0, 0.0, 4.0, 2.0)
-    assert f3.update([bad]) is None and f3.predict() is r3.pred_xy
+    assert f3.update([bad]) is None and f3.predict() is r3
     assert len(f3.flags) == 2 and "not finite" in f3.flags[0] and "no new observation" in f3.flags[1]
     nxt = [Observation(t + 0.2, int(a[f"{role}_id"][w]), *a[f"{role}_xy"][w, H], *a[f"{role}_v"][w, H],
                        a[f"{role}_psi"][w, H], *a[f"{role}_dims"][w]) for role in ("ego", "pred")]
@@ -240,7 +240,7 @@ def test_update_waits_for_both_vehicles_and_resets_on_a_new_pair(stream, ft_rout
     # a good ego observation with a NaN pred one: no step (the histories would end at different times)
     z = [_obs(scenes, w, "ego", H, 0.2 * H), _obs(scenes, w, "pred", H, 0.2 * H, x=float("nan"))]
     assert f.update(z) is None and any("waiting for both" in m for m in f.flags)
-    assert f.predict() is r.pred_xy
+    assert f.predict() is r
     # the pred's observation arrives: the step runs and ρ is updated from the last prediction
     r2 = f.update([_obs(scenes, w, "pred", H, 0.2 * H)])
     assert r2 is not None and r2.ratio_updated
@@ -589,3 +589,33 @@ def test_string_track_ids_stream_as_integer_ones_do():
     assert n >= 3
     with pytest.raises(TypeError):
         g.track(["not", "hashable"], pred)
+
+
+def test_predict_forecasts_from_the_newest_time_and_takes_the_plan():
+    """filterpy's order: update(z) then predict(plan). Between model steps (a 10 Hz feed) the
+    set is forecast from the newest observed time, not from the last 0.2 s grid point; a plan
+    given to predict() conditions the set at the step's own time; rho moves only in update()."""
+    ego, pred = 60, 63
+    stream = _recorded_stream(ego, pred, 100)[:30]
+    f = PredictionFilter.from_pretrained(n_particles=200, seed=5).track(ego, pred)
+    seen = []
+    for t_ms, z in stream:
+        r = f.update(z)
+        p = f.predict()
+        if p is None:
+            continue
+        assert p.t == pytest.approx(t_ms / 1000.0) and np.isfinite(p.pred_xy).all()
+        seen.append((r is not None, p.rho_mean))
+    assert sum(s for s, _ in seen) >= 5 and sum(not s for s, _ in seen) >= 5
+    # between steps the forecast does not move rho
+    assert all(b == a for (sa, a), (sb, b) in zip(seen, seen[1:]) if not sb)
+    # a plan: the ego holding its velocity from its newest observation
+    last_ego = f.buffer.tracks[ego][-1]
+    plan = np.array([last_ego.x, last_ego.y]) + np.outer(0.2 * np.arange(1, 6), [last_ego.vx, last_ego.vy])
+    before, between = f.last, f.buffer.last_time(ego) > f._stepped + 1e-9
+    with pytest.raises(ValueError, match="ego_plan"):
+        f.predict(np.zeros((2, 2)))
+    assert f.last is before  # a refused plan changes nothing
+    q = f.predict(plan)
+    assert q is not before and np.isfinite(q.pred_xy).all() and q.rho_mean == before.rho_mean
+    assert (f.last is before) == between  # between model steps a forecast is returned only

@@ -66,6 +66,7 @@ class StepResult:
     log_l: tuple = (float("nan"), float("nan"))  # (log p_R, log p_L) of this step's observation
     rational_share: float = 0.0  # share of rational draws in the resampled set
     rho_posterior: np.ndarray = None  # p(rho) on the regime posterior's grid (G,), a copy
+    t: float = float("nan")  # the time the prediction is for (its last history point), from update/predict
 
 
 def _track_key(tid):
@@ -301,14 +302,41 @@ class PredictionFilter:
             self.flags.append(f"pred {self.pair[1]} at t={t_p}: covariance is not a finite 2x2 matrix, ignored")
             cov = None
         self.last = self.step(window, 0, ego_plan, obs_cov=cov, obs_xy=obs)
+        self.last.t = t
         self._stepped = t  # only once the step ran: a refused plan leaves the stream where it was
         return self.last
 
-    def predict(self):
-        """filterpy's ``predict()``: the last prediction, resampled pred trajectories (N, F, 2),
-        or None before the first step. The filter predicts inside :meth:`update` (a step needs
-        the new observation's history), so this only reads it."""
-        return None if self.last is None else self.last.pred_xy
+    def predict(self, ego_plan=None):
+        """filterpy's ``predict()``: the particle set for the horizon after the pair's newest
+        observed time, as a :class:`StepResult` (``t`` the time it is for), or None before the
+        first step.
+
+        Without a plan and with nothing observed since the last step it is that step's result.
+        With a plan, or with observations newer than the last step (a tracker faster than the
+        model's 0.2 s), it is a fresh set from the newest history; ρ is not updated (that
+        happens once per model step, in :meth:`update`). A fresh set at the last step's own
+        time replaces that step's result, and the next observation is scored under it; one
+        made between model steps is returned only.
+        """
+        if self.last is None or getattr(self, "pair", None) is None:
+            return self.last
+        t_e, t_p = (self.buffer.last_time(i) for i in self.pair)
+        if t_e is None or t_p is None:  # a vehicle has left (the buffer forgot it): the last set stands
+            return self.last
+        t = min(t_e, t_p)
+        if ego_plan is None and t <= self._stepped + 1e-9:
+            return self.last
+        window = self.buffer.window(*self.pair, t=t)
+        if window is None:
+            return self.last
+        one, plan = self._checked(window, 0, ego_plan)
+        same = t <= self._stepped + 1e-9
+        res = self._propose(one, plan, self.last.ratio_updated if same else False,
+                            self.last.log_l if same else (float("nan"), float("nan")), lambda name: None, keep=same)
+        res.t = t
+        if same:
+            res.log_evidence = self.last.log_evidence
+        return res
 
     def step(self, scenes, w, ego_plan=None, obs_cov=None, obs_xy=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
@@ -325,6 +353,19 @@ class PredictionFilter:
             self.timings[name] = tick[-1] - tick[-2]
 
         m = self.model
+        one, plan = self._checked(scenes, w, ego_plan)
+        obs = one.arrays["pred_xy"][0, scenes.n_hist - 1] if obs_xy is None else np.asarray(obs_xy, dtype=np.float64)
+        updated, log_l = False, (float("nan"), float("nan"))
+        if self._previous is not None and np.isfinite(obs).all():
+            log_l = m.score(self._previous, obs, obs_cov)
+            self.ratio.predict()
+            updated = self.ratio.update(*log_l)
+        lap("ratio_update")
+        return self._propose(one, plan, updated, log_l, lap)
+
+    def _checked(self, scenes, w, ego_plan):
+        """The one-window set and the plan, validated before any state changes."""
+        m = self.model
         plan, bad_plan = m.check_plan(ego_plan)  # a misshapen plan raises before any state changes
         H = scenes.n_hist
         one = scenes.take(np.array([w]))
@@ -336,13 +377,14 @@ class PredictionFilter:
             raise ValueError(f"window {w}: non-finite {', '.join(odd)} in the history; nothing was stepped")
         if bad_plan:
             self.flags.append("ego_plan has NaN or inf: the ego's predicted marginal stands in")
-        obs = one.arrays["pred_xy"][0, H - 1] if obs_xy is None else np.asarray(obs_xy, dtype=np.float64)
-        updated, log_l = False, (float("nan"), float("nan"))
-        if self._previous is not None and np.isfinite(obs).all():
-            log_l = m.score(self._previous, obs, obs_cov)
-            self.ratio.predict()
-            updated = self.ratio.update(*log_l)
-        lap("ratio_update")
+        return one, plan
+
+    def _propose(self, one, plan, updated, log_l, lap, keep=True):
+        """Steps 1–5 on the one-window set: the particle set for the horizon after its last time.
+        With ``keep`` it becomes the last prediction (and the densities the next observation is
+        scored under); without, the filter's state other than its generators is left as it was."""
+        m = self.model
+        H = one.n_hist
         lrn = m.learned(one, plan, self.torch_generator)
         lap("features_route_posterior_cvae")
         rat = m.rational(one, lrn.plan, lrn.route, lrn.batch.route_probs[0, 0], self._last_u)
@@ -371,14 +413,17 @@ class PredictionFilter:
         L, W = one.arrays["pred_dims"][0]
         Le, We = one.arrays["ego_dims"][0]
         hits = overlaps(cand_xy, hp, L, W, lrn.plan[None], he[None], Le, We)
-        self._previous = m.densities(lrn, logw[:n_k], rat)
         opt = rat.opt
-        self._last_u = rat.warm
+        if keep:
+            self._previous = m.densities(lrn, logw[:n_k], rat)
+            self._last_u = rat.warm
         lap("collision_and_outputs")
-        self.last = StepResult(
+        res = StepResult(
             cand_xy[idx], cand_sd[idx], normalized(logw), ess(logw), lrn.n_s, n_k, n_opt, lrn.widened,
             float(hits[idx].mean()), float(hits[:n_k].mean()),
             float(self.ratio.log_evidence) if updated else float("nan"), lrn.batch.route_probs[0, 0], self.ratio.mean,
             self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt is not None and opt.fallback),
             float(self.ratio.p_rational_now), log_l, float(np.mean(idx >= n_k)), self.ratio.marginal.copy())
-        return self.last
+        if keep:
+            self.last = res
+        return res
