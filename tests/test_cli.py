@@ -323,3 +323,22 @@ def test_commands_refuse_a_cost_of_another_horizon(capsys):
         rc = main([cmd[0], "--data-dir", str(data_dir()), *cmd[1:], "--model", str(models_dir() / "cvae-ft-1s"),
                    "--irl", str(models_dir() / "irl-ft-3s" / "cost.json")])
         assert rc == 2 and "the cost plans 3 s" in capsys.readouterr().err
+
+
+def test_an_interrupt_exits_130_in_one_line_and_leaves_no_output(tmp_path, monkeypatch, capsys):
+    """Ctrl-C (KeyboardInterrupt) mid-command: exit 130, one line, and the output file that was
+    being written is not left behind (atomic writes). The interrupt is raised inside the write,
+    deterministically; a real SIGINT's timing decides where it lands (numba's compiler
+    callbacks swallow one), so it is not used here."""
+    import particlepred.scenes.dataset as dataset
+
+    out = tmp_path / "s.npz"
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dataset.np, "savez_compressed", interrupted)
+    rc = main(["scenes", "--data-dir", str(data_dir()), "--files", "033", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 130 and err.strip().splitlines() == ["particlepred scenes: interrupted"]
+    assert not out.exists() and not list(tmp_path.glob(".tmp-*"))

@@ -174,6 +174,9 @@ def main(argv=None):
     except (ParticlepredError, OSError) as exc:
         print(f"particlepred {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: every file is written atomically, so none is left half-written
+        print(f"particlepred {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -2,6 +2,10 @@
 
 import sys
 
-from particlepred.cli import main
+try:
+    from particlepred.cli import main
 
-sys.exit(main())
+    sys.exit(main())
+except KeyboardInterrupt:  # Ctrl-C during the imports, before main() can catch it
+    print("particlepred: interrupted", file=sys.stderr)
+    sys.exit(130)

@@ -31,8 +31,8 @@ def cmd_scenes(args):
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
     scenes = _scenes_for(files, rs, int(round(args.future_s / 0.2)))
+    summary = summarize(scenes, rs)  # all the work first, then the outputs: an interrupt leaves none
     scenes.save(args.out)
-    summary = summarize(scenes, rs)
     if args.json:
         write_json(summary, args.json)
     acc = summary["route_top1_accuracy"]
