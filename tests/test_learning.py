@@ -222,3 +222,45 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     (tmp_path / "m" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(DataError, match="noise_prior"):
         CVAEPredictor.load(tmp_path / "m")
+
+
+@pytest.mark.parametrize("where, key, value, match", [
+    ("cvae", "hidden", "abc", "hidden must be int"), ("cvae", "hidden", 128.0, "hidden must be int"),
+    ("cvae", "hidden", -5, "hidden must be int"), ("cvae", "hidden", 100000, "hidden must be int"),
+    ("cvae", "n_future", "5", "n_future must be int"), ("cvae", "dropout", float("nan"), "dropout"),
+    ("cvae", "bogus", 1, "unknown field 'bogus'"), ("kf", "dt", float("nan"), "dt must be"),
+    ("kf", "q", "30", "q must be"), ("kf", "r", -0.1, "r must be"), ("kf", None, None, "two filters"),
+])
+def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_path, where, key, value, match):
+    pred, _ = tiny
+    folder = tmp_path / "m"
+    pred.save(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    if where == "cvae":
+        cfg["cvae"][key] = value
+    elif key is None:
+        cfg["kf"] = cfg["kf"][:1]  # a one-entry KF list
+    else:
+        cfg["kf"][0][key] = value
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match=match) as exc:
+        CVAEPredictor.load(folder)
+    assert "\n" not in str(exc.value)
+
+
+def test_non_finite_or_zero_scaled_weights_are_refused(tiny, tmp_path):
+    pred, _ = tiny
+    folder = tmp_path / "m"
+    pred.save(folder)
+    state = torch.load(folder / "weights.pt", weights_only=True)
+    key = next(k for k in state if k.startswith("model."))
+    state[key] = state[key] * float("nan")
+    torch.save(state, folder / "weights.pt")
+    with pytest.raises(DataError, match="non-finite"):
+        CVAEPredictor.load(folder)
+    pred.save(folder)
+    state = torch.load(folder / "weights.pt", weights_only=True)
+    state["x_std"] = state["x_std"] * 0
+    torch.save(state, folder / "weights.pt")
+    with pytest.raises(DataError, match="scales must be > 0"):
+        CVAEPredictor.load(folder)

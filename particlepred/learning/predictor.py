@@ -23,6 +23,37 @@ from particlepred.learning.features import ROLES, NoisePrior, build_batch
 
 FORMAT = "particlepred-cvae-1"
 
+# field -> (type, low, high): checked before anything is allocated (a "hidden" of 100000 would
+# ask for tens of GB), so a bad config is one line, not a crash in the first step
+CVAE_SCHEMA = {"n_x": (int, 1, 4096), "n_future": (int, 1, 50), "n_surr_feat": (int, 1, 256), "z_dim": (int, 1, 256),
+               "hidden": (int, 1, 2048), "surr_hidden": (int, 1, 1024), "dropout": (float, 0.0, 0.99),
+               "beta": (float, 0.0, 1e3), "use_surr": (bool, None, None)}
+KF_SCHEMA = {"q": (float, 1e-9, 1e6), "r": (float, 1e-9, 1e3), "p_vel": (float, 1e-9, 1e6), "p_acc": (float, 1e-9, 1e6),
+             "dt": (float, 1e-3, 10.0)}
+
+
+def _checked_fields(obj, schema, where):
+    """``obj`` (a dict) against ``schema``: known keys only, each of its type and within range."""
+    if not isinstance(obj, dict):
+        raise DataError(f"{where}: expected an object, got {type(obj).__name__}")
+    unknown = sorted(set(obj) - set(schema))
+    if unknown:
+        raise DataError(f"{where}: unknown field {unknown[0]!r}")
+    for key, (kind, lo, hi) in schema.items():
+        if key not in obj:
+            continue
+        v = obj[key]
+        if kind is bool:
+            ok = isinstance(v, bool)
+        elif kind is int:
+            ok = isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+        else:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and lo <= v <= hi
+        if not ok:
+            rng = "true or false" if kind is bool else f"{kind.__name__} in [{lo:g}, {hi:g}]"
+            raise DataError(f"{where}: {key} must be {rng}, got {v!r}")
+    return obj
+
 
 class CVAEPredictor:
     """Sample joint (pred, ego) futures for scene windows.
@@ -135,8 +166,10 @@ class CVAEPredictor:
                 cfg = json.load(fh)
             if cfg.get("format") != FORMAT:
                 raise DataError(f"{cpath}: not a particlepred CVAE config (format {cfg.get('format')!r})")
-            config = CVAEConfig(**cfg["cvae"])
-            kf = tuple(KFConfig(**k) for k in cfg["kf"])
+            config = CVAEConfig(**_checked_fields(cfg["cvae"], CVAE_SCHEMA, f"{cpath}: cvae"))
+            if not (isinstance(cfg["kf"], list) and len(cfg["kf"]) == 2):
+                raise DataError(f"{cpath}: kf must list two filters (pred, ego)")
+            kf = tuple(KFConfig(**_checked_fields(k, KF_SCHEMA, f"{cpath}: kf")) for k in cfg["kf"])
         except DataError:
             raise
         except Exception as exc:
@@ -156,6 +189,11 @@ class CVAEPredictor:
             n_levels = len(NoisePrior.from_dict(cfg["noise_prior"]).pos_std) if "noise_prior" in cfg else None
         except (TypeError, KeyError, ValueError) as exc:
             raise DataError(f"{cpath}: corrupt noise_prior ({type(exc).__name__}: {exc})") from None
+        bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad:
+            raise DataError(f"{wpath}: non-finite values in {bad[0]}")
+        if not ((x_std > 0).all() and (y_std > 0).all()):
+            raise DataError(f"{wpath}: the normalisation scales must be > 0")
         if x_mean.shape != (config.n_x,) or y_std.shape[-3:] != (2, config.n_future, 2) or \
                 y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
