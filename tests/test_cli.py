@@ -169,6 +169,8 @@ def test_evaluate_refuses_a_horizon_the_model_was_not_trained_for(tmp_path):
     ["evaluate", "--n-samples", "0"], ["evaluate", "--seed", "-1"], ["train", "--epochs", "0"],
     ["fit-irl", "--stride", "0"], ["evaluate", "--entrance", "99999"], ["train", "--exclude-entrance", "5"],
     ["train", "--noise-aware"], ["train", "--copies", "2"], ["train", "--copies", "0"],
+    ["evaluate", "--filter-particles", "10000000"], ["evaluate", "--seed", str(2**64)],
+    ["evaluate", "--figure", "out.txt"], ["train", "--epochs", "10000000"],
 ])
 def test_bad_arguments_exit_2_without_traceback(tmp_path, args):
     from particlepred.resources import models_dir

@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from particlepred.cli.common import _data_args, _int_at_least
+from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _data_args, _int_at_least, _png
 from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
 from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
 from particlepred.cli.models import cmd_calibrate, cmd_evaluate, cmd_fit_irl, cmd_train
@@ -46,7 +46,7 @@ def build_parser():
     p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="future, s")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--exclude-entrance", type=int, help="leave out windows whose ego enters from this lanelet")
-    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
     p.add_argument("--epochs", type=_int_at_least(1), default=400)
     p.add_argument("--beta", type=float, default=0.1, help="KL weight")
     p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
@@ -64,7 +64,7 @@ def build_parser():
     p.add_argument("--model", required=True, help="CVAE model folder")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--n-samples", type=_int_at_least(10), default=100)
-    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("fit-irl", help="fit the IRL cost (Laplace max-ent IRL) on the pred vehicles")
@@ -93,15 +93,15 @@ def build_parser():
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--entrance", type=int, help="only windows whose ego enters from this lanelet")
     p.add_argument("--n-samples", type=_int_at_least(6), default=100, help="CVAE samples (>= 6: minADE uses 6)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0)
-    p.add_argument("--figure", help="PNG of a few windows with their samples")
+    p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
+    p.add_argument("--figure", type=_png, help="PNG of a few windows with their samples")
     p.add_argument("--card", action="store_true", help="write these results into the model card")
     p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
-    p.add_argument("--cost-figure", help="PNG comparing optimal, recorded and colliding futures with their costs")
+    p.add_argument("--cost-figure", type=_png, help="PNG comparing optimal, recorded and colliding futures with their costs")
     p.add_argument("--filter", action="store_true", help="also stream the prediction filter along every pair (needs --irl)")
     p.add_argument("--tracker-noise", type=float, default=0.0,
                    help="score on histories as a KF tracker on positions with this noise (m) delivers them")
-    p.add_argument("--filter-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--filter-particles", type=_int_at_least(10, MAX_PARTICLES), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
     p.add_argument("--obs-sigma", type=float, default=None,
                    help="with --filter: observation noise floor, m (default: fitted)")
@@ -117,10 +117,10 @@ def build_parser():
                    help="IRL cost file of the model's horizon (default: models/irl-ft/cost.json)")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--pair", help="EGO,PRED track ids (default: the longest stream of the first recording)")
-    p.add_argument("--n-particles", type=_int_at_least(10), default=1000)
-    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--n-particles", type=_int_at_least(10, MAX_PARTICLES), default=1000)
+    p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
     p.add_argument("--json", help="per-step history")
-    p.add_argument("--figure", help="PNG of the rho posterior along the stream")
+    p.add_argument("--figure", type=_png, help="PNG of the rho posterior along the stream")
     p.add_argument("--forgetting", type=float, default=0.0,
                    help="forgetting of the propensity rho toward its prior per step, in [0, 1) (default 0)")
     p.add_argument("--obs-sigma", type=float, default=None,
@@ -144,9 +144,9 @@ def build_parser():
     p.add_argument("--irl", required=True, help="IRL cost file of the same horizon")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--out", required=True, help="settings file (.json), e.g. models/regime-ft/regime-1s.json")
-    p.add_argument("--n-particles", type=_int_at_least(10), default=1000)
+    p.add_argument("--n-particles", type=_int_at_least(10, MAX_PARTICLES), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1)
-    p.add_argument("--seed", type=_int_at_least(0), default=0)
+    p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
     p.set_defaults(func=cmd_fit_regime)
 
     from particlepred.cli.experiments import add_parsers

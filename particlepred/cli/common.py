@@ -48,17 +48,29 @@ def _scenes_for(files, routes, n_future):
     return build_scenes(files, routes, Criteria(n_future=n_future))
 
 
-def _int_at_least(low):
+MAX_INT = 1_000_000  # a fixed cap on counts (epochs, samples, strides): not one that depends on the machine
+MAX_PARTICLES = 100_000
+MAX_SEED = 2**32 - 1  # numpy's and torch's seeds both take it
+
+
+def _int_at_least(low, high=MAX_INT):
     def parse(text):
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        if not (low <= value <= high):
+            raise argparse.ArgumentTypeError(f"must be in [{low}, {high}], got {value}")
         return value
 
     return parse
+
+
+def _png(text):
+    """A figure path: the writer makes PNGs only, so refuse another extension before any work."""
+    if not text.lower().endswith(".png"):
+        raise argparse.ArgumentTypeError(f"figures are written as PNG: {text!r} does not end in .png")
+    return text
 
 
 def _check_entrance(rs, entrance):

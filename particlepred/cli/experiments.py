@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, write_json
+from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _load_routes, _png, _scenes_for, check_horizons, write_json
 from particlepred.errors import ParticlepredError
 from particlepred.resources import data_dir, models_dir
 
@@ -131,12 +131,12 @@ def add_parsers(sub, data_args, int_at_least):
         p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
                        help="IRL cost file of the model's horizon")
         p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
-        p.add_argument("--n-particles", type=int_at_least(10), default=1000)
-        p.add_argument("--seed", type=int_at_least(0), default=0)
+        p.add_argument("--n-particles", type=int_at_least(10, MAX_PARTICLES), default=1000)
+        p.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0)
         p.add_argument("--weighting", choices=["mixture", "paper", "tempered", "copies"], default="mixture",
                        help="particle weights: target over proposal (default), the paper's exp(-C), exp(-rho C_safe) or copies alone")
         p.add_argument("--json", help="write the results here")
-        p.add_argument("--figure", help="PNG of the results")
+        p.add_argument("--figure", type=_png, help="PNG of the results")
         if name == "ratio-sweep":
             p.add_argument("--ego", choices=["constant-speed", "recorded"], default="constant-speed",
                            help="the corner-case ego at 4/6/7/8 m/s (default) or the recorded ego")
