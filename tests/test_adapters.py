@@ -125,7 +125,7 @@ def test_stone_soup_tracks_become_observations_and_predictions_particle_states()
     from stonesoup.types.state import GaussianState
     from stonesoup.types.track import Track
 
-    from particlepred.adapters.stonesoup import observations, particle_states, to_seconds
+    from particlepred.adapters.stonesoup import CA_MAPPING, observations, particle_states, to_seconds
 
     t0 = datetime.datetime(2024, 5, 1, 12, 0, 0)
     cv = Track(id="ego", states=[GaussianState([[1.0], [2.0], [3.0], [0.0]], np.diag([0.04, 1.0, 0.09, 1.0]), timestamp=t0)])
@@ -133,7 +133,10 @@ def test_stone_soup_tracks_become_observations_and_predictions_particle_states()
     ca = Track(id="pred", states=[GaussianState([[5.0], [0.0], [0.0], [6.0], [0.1], [0.0]], np.eye(6) * 0.01,
                                                 timestamp=t0 + datetime.timedelta(seconds=0.2))])
     flags = []
-    a, b = observations({"e": cv, "p": ca}, flags=flags)
+    with pytest.raises(ValueError, match="needs an explicit mapping"):
+        observations({"p": ca})  # 6-D could be 3-D constant velocity: not guessed
+    a, = observations({"e": cv}, flags=flags)
+    b, = observations({"p": ca}, mapping=CA_MAPPING, flags=flags)
     assert (a.track_id, a.x, a.y, a.vx, a.length, a.width) == ("e", 1.0, 3.0, 2.0, 4.4, 1.9)
     np.testing.assert_allclose(a.covariance, np.diag([0.04, 0.09]))
     assert (b.x, b.y, b.vx, b.vy) == (5.0, 6.0, 0.0, 0.1) and b.t - a.t == pytest.approx(0.2)

@@ -619,3 +619,79 @@ def test_predict_forecasts_from_the_newest_time_and_takes_the_plan():
     q = f.predict(plan)
     assert q is not before and np.isfinite(q.pred_xy).all() and q.rho_mean == before.rho_mean
     assert (f.last is before) == between  # between model steps a forecast is returned only
+
+
+def test_jittered_observations_are_interpolated_not_snapped():
+    """A vehicle at 10 m/s observed at 30 Hz with +-10 ms jitter: its grid positions are
+    interpolated exactly (linear motion), not taken from the nearest observation."""
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import ObservationBuffer
+
+    rng = np.random.default_rng(0)
+    buf = ObservationBuffer()
+    for k in range(60):
+        t = k / 30 + rng.uniform(-0.01, 0.01)
+        for tid, y in ((1, 0.0), (2, 5.0)):
+            buf.add(Observation(t=t, track_id=tid, x=10.0 * t, y=y, vx=10.0, vy=0.0, heading=0.0, length=4.5, width=1.8))
+    T = 1.5
+    w = buf.window(1, 2, t=T)
+    np.testing.assert_allclose(w.arrays["ego_xy"][0, :, 0], 10.0 * buf.grid(T), atol=1e-9)
+    np.testing.assert_allclose(buf.position_at(2, 1.234)[0], [12.34, 5.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("period_ms, n_min", [(17, 8), (400, 4)])
+def test_model_steps_stay_on_a_0_2_s_grid_and_score_every_step_at_any_rate(period_ms, n_min):
+    """60 Hz and 2.5 Hz feeds: the model steps are exactly 0.2 s apart (a slow feed brings two
+    per update) and every step after the first updates rho."""
+    ego, pred = 60, 63
+    f = PredictionFilter.from_pretrained(n_particles=100, seed=1).track(ego, pred)
+    times, updated = [], []
+    for _, z in _recorded_stream(ego, pred, period_ms)[: int(4000 / period_ms)]:
+        before = f._stepped
+        r = f.update(z)
+        if r is not None:
+            steps = int(round((r.t - before) / 0.2)) if before is not None else 1
+            times.append(r.t)
+            updated.append((before is None) or r.ratio_updated)
+            assert steps >= 1
+    assert len(times) >= n_min and all(updated)
+    gaps = np.diff(times)
+    np.testing.assert_allclose(gaps / 0.2, np.round(gaps / 0.2), atol=1e-9)
+    assert (np.round(gaps / 0.2) == (2 if period_ms == 400 else 1)).all()
+
+
+def test_forecasts_between_steps_leave_the_stream_s_results_unchanged():
+    """Calling predict() after every 10 Hz update (fresh forecasts between model steps) must not
+    change what the model steps themselves give."""
+    ego, pred = 60, 63
+    stream = _recorded_stream(ego, pred, 100)[:40]
+    f = PredictionFilter.from_pretrained(n_particles=100, seed=7).track(ego, pred)
+    g = PredictionFilter.from_pretrained(n_particles=100, seed=7).track(ego, pred)
+    for _, z in stream:
+        a, b = f.update(z), g.update(z)
+        g.predict()
+        assert (a is None) == (b is None)
+        if a is not None:
+            np.testing.assert_array_equal(a.pred_xy, b.pred_xy)
+            assert a.rho_mean == b.rho_mean
+
+
+def test_one_far_future_timestamp_does_not_wipe_the_buffer():
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import ObservationBuffer
+
+    buf = ObservationBuffer()
+    for k in range(6):
+        buf.add(Observation(t=0.2 * k, track_id=1, x=float(k), y=0.0, vx=5.0, vy=0.0, heading=0.0, length=4.5, width=1.8))
+    problem = buf.add(Observation(t=1e6, track_id=9, x=0.0, y=0.0, vx=0.0, vy=0.0, heading=0.0, length=4.5, width=1.8))
+    assert problem is not None and "ahead of the stream" in problem and buf.ready(1)
+    # a stream that really moved on confirms the jump
+    buf.add(Observation(t=1e6 + 0.2, track_id=9, x=0.0, y=0.0, vx=0.0, vy=0.0, heading=0.0, length=4.5, width=1.8))
+    assert 1 not in buf.tracks
+
+
+def test_predict_after_a_scene_step_returns_that_step(stream, ft_routes):
+    scenes, ws, _, _ = stream
+    f = _filter(stream, ft_routes, seed=0).track(int(scenes.ego_id[ws[0]]), int(scenes.pred_id[ws[0]]))
+    r = f.step(scenes, ws[0], ego_plan=scenes.ego_xy[ws[0], 6:])
+    assert f.predict() is r

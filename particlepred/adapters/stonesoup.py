@@ -7,7 +7,8 @@ object with Stone Soup's ``state_vector``, ``covar``, ``timestamp`` and ``metada
 
 - :func:`observations` turns each track's latest state (or its latest at or before a time) into
   an ``Observation``: position and velocity through ``mapping`` (Stone Soup's usual
-  (x, vx, y, vy) layout by default, (x, vx, ax, y, vy, ay) recognised for 6-D states), the
+  (x, vx, y, vy) layout by default; :data:`CA_MAPPING` for (x, vx, ax, y, vy, ay); any other
+  size needs its mapping, since a 6-D state may as well be 3-D constant velocity), the
   position covariance from the state's ``covar``, length and width from the track's metadata
   keys ``length`` and ``width`` (which Stone Soup carries over from the detections), else
   :data:`DEFAULT_SIZE`, flagged. Times are seconds since :data:`EPOCH` for ``datetime``
@@ -27,7 +28,8 @@ from particlepred.adapters.observation import Observation
 
 DEFAULT_SIZE = (4.5, 1.8)  # m, length and width of a passenger car, where a track carries none
 EPOCH = datetime.datetime(1970, 1, 1)
-LAYOUTS = {4: ((0, 2), (1, 3)), 6: ((0, 3), (1, 4))}  # state dimension -> (position, velocity) indices
+LAYOUTS = {4: ((0, 2), (1, 3))}  # state dimension -> (position, velocity) indices: Stone Soup's 2-D CV
+CA_MAPPING = ((0, 3), (1, 4))  # a 2-D constant-acceleration state (x, vx, ax, y, vy, ay): pass it as mapping
 MOVING_MPS = 0.5  # below this speed the heading comes from the metadata, not the velocity
 
 
@@ -72,7 +74,8 @@ def observations(tracks, timestamp=None, mapping=None, flags=None):
         Take each track's latest state at or before this time (default: its latest state);
         a track with none is left out.
     mapping : ((int, int), (int, int)), optional
-        Indices of (x, y) and (vx, vy) in the state vector (default by its size, :data:`LAYOUTS`).
+        Indices of (x, y) and (vx, vy) in the state vector (default for 4-D states,
+        :data:`LAYOUTS`; :data:`CA_MAPPING` for 2-D constant acceleration).
     flags : list, optional
         Receives one line per track whose size was missing.
 

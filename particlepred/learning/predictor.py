@@ -143,7 +143,8 @@ class CVAEPredictor:
 
     # -- persistence ----------------------------------------------------------------------
     def save(self, folder):
-        """Write ``weights.pt`` and ``config.json`` atomically into ``folder``."""
+        """Write ``weights.pt`` and ``config.json`` (and ``calibration.json`` where the model has
+        one) atomically into ``folder``."""
         os.makedirs(folder, exist_ok=True)
         state = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         state.update(x_mean=torch.tensor(self.x_mean), x_std=torch.tensor(self.x_std), y_std=torch.tensor(self.y_std))
@@ -153,6 +154,8 @@ class CVAEPredictor:
         with atomic_path(os.path.join(folder, "config.json")) as tmp:
             with open(tmp, "w") as fh:
                 json.dump(cfg, fh, indent=2)
+        if self.calibration is not None:  # a calibrated model stays calibrated where it is saved
+            self.calibration.save(folder)
 
     @classmethod
     def load(cls, folder):

@@ -72,7 +72,9 @@ def _noise_prior(scenes, n_future):
                              grid_r=NOISE_GRID_R)
             per.append(cfg)
         done = [k for k, c in enumerate(per) if c is not None]
-        kfs.append(tuple(per[k] if per[k] is not None else per[min(done, key=lambda i: abs(i - k))]
+        if not done:  # no level with enough windows: the role's one KF, tuned on all of them
+            per, done = [_tune_kfs(scenes, n_future)[j]], [0]
+        kfs.append(tuple(per[k] if k < len(per) and per[k] is not None else per[min(done, key=lambda i: abs(i - k))]
                          for k in range(len(levels))))
     return NoisePrior(levels, tuple(kfs))
 

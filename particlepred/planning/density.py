@@ -77,7 +77,8 @@ class RationalDensity:
         if c.shape != self.mean_sd.shape or not (np.isfinite(c).all() and (c > 0).all()):
             raise ValueError(f"scale must be {self.mean_sd.shape} finite values > 0")
         cov = self.cov_sd * c[:, :, None] * c[:, None, :]
-        return RationalDensity(self.problem, self.x_opt, self.cov_x, self.mean_sd, cov, c**2)
+        total = c**2 if self.scale is None else self.scale * c**2  # scaling twice composes
+        return RationalDensity(self.problem, self.x_opt, self.cov_x, self.mean_sd, cov, total)
 
     @classmethod
     def at_optimum(cls, mpc, problem, result):

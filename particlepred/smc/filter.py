@@ -38,7 +38,6 @@ from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
 from particlepred.smc.stream import DT, TIME_TOL_S
 
-MAX_SCORE_LAG_S = 0.1  # s: a step later than DT + this after the last one scores no evidence (a gap)
 
 
 @dataclass
@@ -179,6 +178,11 @@ class PredictionFilter:
         **kw
             Passed to the constructor.
 
+        The regime settings (ρ₀, λ, the kernel width, the rational density's calibration) come
+        from ``models/regime-ft/`` for the horizon whatever ``model`` and ``cost`` are: they
+        were fitted for the shipped defaults; pass ``ratio=`` and the widths to the
+        constructor for another model's own fit (``particlepred fit-regime``).
+
         Examples
         --------
         >>> f = PredictionFilter.from_pretrained(n_particles=100, seed=0)
@@ -243,12 +247,13 @@ class PredictionFilter:
 
         Observations come at any rate and timing (10 Hz, 30 Hz, jittered, with drops): the
         buffer interpolates each track onto the model's 5 Hz grid
-        (:mod:`~particlepred.smc.stream`). A step runs once the newest time both vehicles are
-        observed at, t, is a model step (0.2 s, within 20 ms) after the last step and both
-        histories cover the second before t; the prediction is for the horizon after t. The new
-        evidence for ρ is the pred's position interpolated at the last prediction's first step
-        (scored once per model step, whatever the tracker's rate); after a longer gap ρ is not
-        updated, and that is flagged.
+        (:mod:`~particlepred.smc.stream`). Model steps are anchored on a grid every 0.2 s from
+        the stream's first step: each runs once the newest time both vehicles are observed at
+        reaches its grid time T (within 20 ms), on the histories interpolated up to T, and the
+        pred's position at T scores the last prediction (once per model step, whatever the
+        tracker's rate; a slow feed may bring two steps at once). Where the buffer cannot bridge
+        a gap the stream restarts at the newest time, without evidence, and says so in
+        ``self.flags``. :meth:`predict` forecasts from the newest time between steps.
 
         Parameters
         ----------
@@ -261,10 +266,10 @@ class PredictionFilter:
         Returns
         -------
         StepResult or None
-            None while a history is incomplete, when the pair's last observations differ in
-            time, or when ``z`` brought no new observation of the pred (the last prediction
-            stays in :meth:`predict`; each case is flagged). Odd observations (NaN, time going
-            backwards) are dropped and listed in ``self.flags``; the stream carries on.
+            The last model step this call ran, or None: while a history is incomplete, before
+            the next grid time, or when ``z`` brought nothing new of the pair (flagged). Odd
+            observations (NaN, time going backwards) are dropped and listed in ``self.flags``;
+            the stream carries on.
         """
         if getattr(self, "pair", None) is None:
             raise ValueError("call track(ego_id, pred_id) before update(z)")
@@ -276,35 +281,43 @@ class PredictionFilter:
         if t_e is None or t_p is None:
             return None
         t = min(t_e, t_p)  # the newest time both vehicles are observed at (or after)
-        if self._stepped is not None and t < self._stepped + DT - TIME_TOL_S:
-            # not yet the next model step: a faster tracker's frame, or one vehicle still to come
-            if max(t_e, t_p) >= self._stepped + DT - TIME_TOL_S:
+        if self._stepped is not None and t <= self._stepped + 1e-9:
+            if max(t_e, t_p) > self._stepped + 1e-9:
                 self.flags.append(f"pair {self.pair}: ego observed at t={t_e}, pred at t={t_p}; waiting for both")
-            elif t <= self._stepped + 1e-9:
+            else:
                 self.flags.append(f"no new observation of the pair {self.pair} after t={self._stepped}")
             return None
-        window = self.buffer.window(*self.pair, t=t)
-        if window is None:  # a history does not cover the last second yet (a start, or a gap)
-            return None
-        obs, cov = None, self.buffer.tracks[self.pair[1]][-1].covariance
-        if self._stepped is not None:
-            if t - self._stepped <= DT + MAX_SCORE_LAG_S:
-                # the pred where the last prediction's first step was: interpolated at that time,
-                # however the tracker's frames fell around it
-                got = self.buffer.position_at(self.pair[1], self._stepped + DT)
-                if got is not None:
-                    obs, cov = got
-            else:
-                self.flags.append(f"pair {self.pair}: {t - self._stepped:.2f} s since the last step; rho not updated")
-        if obs is None:
-            self._previous = None  # nothing observed at the last prediction's time: no evidence to score
+        out = None
+        # model steps on the grid anchored at the last one, every DT, as far as the pair is
+        # observed: a slow feed may owe two, a fast one none until the next grid time
+        while self._stepped is not None and t >= self._stepped + DT - TIME_TOL_S:
+            T = self._stepped + DT
+            window = self.buffer.window(*self.pair, t=T)
+            if window is None:  # a gap the buffer does not bridge: start again at t (below)
+                self.flags.append(f"pair {self.pair}: no history at t={T:.2f} (a gap); restarting at t={t}, rho not updated")
+                self._stepped, self._previous = None, None
+                break
+            out = self._assimilate_and_step(window, T, ego_plan)
+        if self._stepped is None:  # the first step of a stream, or after a gap
+            window = self.buffer.window(*self.pair, t=t)
+            if window is None:  # a history does not cover the last second yet
+                return out
+            self._previous = None
+            out = self._assimilate_and_step(window, t, ego_plan)
+        return out
+
+    def _assimilate_and_step(self, window, T, ego_plan):
+        """One model step at grid time ``T``: the pred's position there scores the last
+        prediction (with its nearest observation's covariance), then the set for after ``T``."""
+        got = self.buffer.position_at(self.pair[1], T)
+        cov = None if got is None else got[1]
         if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
-            self.flags.append(f"pred {self.pair[1]} at t={t_p}: covariance is not a finite 2x2 matrix, ignored")
+            self.flags.append(f"pred {self.pair[1]} at t={T}: covariance is not a finite 2x2 matrix, ignored")
             cov = None
-        self.last = self.step(window, 0, ego_plan, obs_cov=cov, obs_xy=obs)
-        self.last.t = t
-        self._stepped = t  # only once the step ran: a refused plan leaves the stream where it was
-        return self.last
+        res = self.step(window, 0, ego_plan, obs_cov=cov)
+        res.t = T
+        self._stepped = T  # only once the step ran: a refused plan leaves the stream where it was
+        return res
 
     def predict(self, ego_plan=None):
         """filterpy's ``predict()``: the particle set for the horizon after the pair's newest
@@ -318,22 +331,27 @@ class PredictionFilter:
         time replaces that step's result, and the next observation is scored under it; one
         made between model steps is returned only.
         """
-        if self.last is None or getattr(self, "pair", None) is None:
+        if self.last is None or getattr(self, "pair", None) is None or self._stepped is None:
             return self.last
         t_e, t_p = (self.buffer.last_time(i) for i in self.pair)
         if t_e is None or t_p is None:  # a vehicle has left (the buffer forgot it): the last set stands
             return self.last
         t = min(t_e, t_p)
-        if ego_plan is None and t <= self._stepped + 1e-9:
+        if t < self._stepped - 1e-9 or (ego_plan is None and t <= self._stepped + 1e-9):
             return self.last
-        window = self.buffer.window(*self.pair, t=t)
+        same = abs(t - self._stepped) <= 1e-9
+        window = self.buffer.window(*self.pair, t=self._stepped if same else t)
         if window is None:
             return self.last
         one, plan = self._checked(window, 0, ego_plan)
-        same = t <= self._stepped + 1e-9
+        if not same:  # a forecast between model steps leaves the stream's random numbers as they were
+            saved = self.rng.bit_generator.state, self.torch_generator.get_state()
         res = self._propose(one, plan, self.last.ratio_updated if same else False,
                             self.last.log_l if same else (float("nan"), float("nan")), lambda name: None, keep=same)
-        res.t = t
+        if not same:
+            self.rng.bit_generator.state = saved[0]
+            self.torch_generator.set_state(saved[1])
+        res.t = self._stepped if same else t
         if same:
             res.log_evidence = self.last.log_evidence
         return res

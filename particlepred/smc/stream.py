@@ -5,9 +5,10 @@ and timing the tracker delivers them (10 Hz, 30 Hz, jittered, with drops), and b
 one-window :class:`~particlepred.scenes.dataset.SceneSet` the filter steps on by interpolating
 each track onto the model's 5 Hz grid ending at a given time: ego and pred histories, the
 surrounding vehicles' histories, sizes, and the reported position std. A grid point needs two
-observations that bracket it at most :data:`MAX_GAP_S` apart (or one within
-:data:`TIME_TOL_S`); a longer gap therefore restarts the history until it again covers 1 s.
-Positions and velocities are interpolated linearly, headings along the shorter arc.
+observations that bracket it at most :data:`MAX_GAP_S` apart, or, just beyond the first or the
+last observation (within :data:`TIME_TOL_S`), one that carries it there by its own velocity; a
+longer gap therefore restarts the history until it again covers 1 s. Positions and velocities
+are interpolated linearly, headings along the shorter arc.
 
 It never raises on an odd observation: :meth:`ObservationBuffer.add` returns the problem (NaN, a
 size <= 0, time not after the track's last) and drops that observation, so the stream carries on.
@@ -26,6 +27,7 @@ FORGET_S = 2.0  # s: a track unseen this long is dropped from the buffer
 MAX_GAP_S = 0.5  # s: two observations further apart than this are not interpolated between
 TIME_TOL_S = 0.02  # s: an observation this close to a grid time stands for it (jitter, float times)
 KEEP_S = 1.6  # s of raw observations kept per track: the 1 s grid plus room for a gap at its start
+JUMP_S = 30.0  # s: an observation this far ahead of the newest is dropped unless a second one confirms it
 
 
 class ObservationBuffer:
@@ -45,12 +47,20 @@ class ObservationBuffer:
         self.n_hist, self.n_surr, self.surr_radius_m, self.forget_s = n_hist, n_surr, surr_radius_m, forget_s
         self.tracks = {}
         self.latest = -np.inf  # the newest observation time seen
+        self._jump = None  # a far-ahead time seen once, waiting for a second observation to confirm it
         self.meta = {"scenario": scenario, "files": ["stream"], "routes": list(routes),
                      "criteria": {"n_hist": n_hist, "n_future": 0, "dt": DT}}
 
     def add(self, ob):
         """Append an observation; returns None, or why it was dropped."""
         problem = ob.problem()
+        if problem is None and self.tracks and ob.t > self.latest + JUMP_S:
+            # one glitched timestamp far ahead would make every track stale at once; a stream that
+            # really moved on confirms the jump with a second observation near that time
+            if self._jump is None or abs(ob.t - self._jump) > 1.0:
+                self._jump = ob.t
+                return f"track {ob.track_id} at t={ob.t}: {ob.t - self.latest:.0f} s ahead of the stream, dropped"
+        self._jump = None if problem is None else self._jump
         if problem is None and ob.t > self.latest:
             self.latest = ob.t
             # a track not seen for forget_s is gone: without this the buffer keeps every id it
@@ -89,19 +99,24 @@ class ObservationBuffer:
         out, out_psi, used = np.full((len(times), 4), np.nan), np.full(len(times), np.nan), set()
         for k, tau in enumerate(times):
             j = int(np.argmin(np.abs(ts - tau)))
-            if abs(ts[j] - tau) <= TIME_TOL_S:  # an observation at (about) this time: itself
+            if abs(ts[j] - tau) <= 1e-9:  # an observation at this very time: itself
                 out[k], out_psi[k] = vals[j], psi[j]
                 used.add(j)
                 continue
             i = int(np.searchsorted(ts, tau)) - 1
-            if i < 0 or i + 1 >= len(ts) or ts[i + 1] - ts[i] > MAX_GAP_S:
-                if partial:
-                    continue
+            if 0 <= i and i + 1 < len(ts) and ts[i + 1] - ts[i] <= MAX_GAP_S:  # bracketed: interpolate
+                f = (tau - ts[i]) / (ts[i + 1] - ts[i])
+                out[k] = vals[i] + f * (vals[i + 1] - vals[i])
+                out_psi[k] = np.angle(np.exp(1j * (psi[i] + f * np.angle(np.exp(1j * (psi[i + 1] - psi[i]))))))
+                used.update((i, i + 1))
+            elif abs(ts[j] - tau) <= TIME_TOL_S and (j == 0 or j == len(ts) - 1):
+                # just beyond either end (jitter): carried by the observation's own velocity
+                h = tau - ts[j]
+                out[k] = vals[j] + h * np.array([vals[j, 2], vals[j, 3], 0.0, 0.0])
+                out_psi[k] = psi[j]
+                used.add(j)
+            elif not partial:
                 return None
-            f = (tau - ts[i]) / (ts[i + 1] - ts[i])
-            out[k] = vals[i] + f * (vals[i + 1] - vals[i])
-            out_psi[k] = psi[i] + f * np.angle(np.exp(1j * (psi[i + 1] - psi[i])))
-            used.update((i, i + 1))
         return out[:, :2], out[:, 2:], out_psi, [obs[j] for j in sorted(used)]
 
     def position_at(self, track_id, t):
@@ -141,7 +156,7 @@ class ObservationBuffer:
         t0 = t
         near = []
         for tid, obs in self.tracks.items():
-            if tid in (_key(ego_id), _key(pred_id)) or abs(obs[-1].t - t0) > MAX_GAP_S:
+            if tid in (_key(ego_id), _key(pred_id)) or obs[-1].t < t0 - MAX_GAP_S or obs[0].t > t0 + MAX_GAP_S:
                 continue
             at = self._at(tid, times, partial=True)  # a neighbour's history as far back as it is covered
             if at is None or not np.isfinite(at[0][-1]).all():
@@ -182,7 +197,8 @@ def _numeric(tid):
 
 def _pos_std(obs):
     """The history's position std per axis from the observations' covariances (the mean of
-    sqrt(trace / 2) over those that carry a finite, positive semi-definite one; 0 without)."""
+    sqrt(trace / 2) over those that carry a finite one with a non-negative trace; 0 without;
+    :meth:`Observation.problem` already refused the others)."""
     vals = []
     for o in obs:
         c = getattr(o, "covariance", None)
