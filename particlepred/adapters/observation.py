@@ -13,6 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 
+MAX_COORD_M = 1e7  # m: map coordinates (UTM-like) are far below this; beyond it a value is garbage
+MAX_SPEED_MPS = 100.0  # m/s: no road vehicle here; a larger speed is a tracker fault
+MAX_SIZE_M = 50.0
+
+
 @dataclass(frozen=True)
 class Observation:
     """One vehicle at one time (SI units, radians).
@@ -50,6 +55,10 @@ class Observation:
                 return f"{name} is not finite"
         if self.length <= 0 or self.width <= 0:
             return "non-positive vehicle size"
+        if max(abs(self.x), abs(self.y)) > MAX_COORD_M:
+            return f"position beyond {MAX_COORD_M:g} m of the map's origin"
+        if math.hypot(self.vx, self.vy) > MAX_SPEED_MPS or max(self.length, self.width) > MAX_SIZE_M:
+            return f"speed above {MAX_SPEED_MPS:g} m/s or size above {MAX_SIZE_M:g} m"
         if self.covariance is not None:
             c = np.asarray(self.covariance, dtype=np.float64)
             if c.shape != (2, 2) or not np.isfinite(c).all() or np.linalg.eigvalsh(0.5 * (c + c.T)).min() < 0:

@@ -20,6 +20,7 @@ from collections import deque
 
 import numpy as np
 
+from particlepred.adapters.observation import MAX_SPEED_MPS
 from particlepred.scenes.dataset import KEYS, OPTIONAL, SceneSet
 
 DT = 0.2
@@ -27,6 +28,7 @@ FORGET_S = 2.0  # s: a track unseen this long is dropped from the buffer
 MAX_GAP_S = 0.5  # s: two observations further apart than this are not interpolated between
 TIME_TOL_S = 0.02  # s: an observation this close to a grid time stands for it (jitter, float times)
 KEEP_S = 1.6  # s of raw observations kept per track: the 1 s grid plus room for a gap at its start
+JUMP_SLACK_M = 3.0  # m: a tracker's own position error on top of the largest plausible motion
 JUMP_S = 30.0  # s: an observation this far ahead of the newest is dropped unless a second one confirms it
 
 
@@ -72,6 +74,9 @@ class ObservationBuffer:
             buf = self.tracks.setdefault(_key(ob.track_id), deque())
             if buf and ob.t <= buf[-1].t:
                 problem = f"time {ob.t} is not after {buf[-1].t}"
+            elif buf and np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y) > MAX_SPEED_MPS * (ob.t - buf[-1].t) + JUMP_SLACK_M:
+                jump = np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y)
+                problem = f"implausible jump of {jump:.0f} m in {ob.t - buf[-1].t:.2f} s, dropped"
             else:
                 buf.append(ob)
                 while buf and buf[0].t < ob.t - KEEP_S:
