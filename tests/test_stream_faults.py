@@ -129,3 +129,21 @@ def test_a_track_id_that_switches_mid_stream_restarts_that_vehicle(clean):
             f.update(relabel(k, z))
             n += f.predict() is not None
     assert n > 5
+
+
+@pytest.mark.parametrize("jitter_ms", [10.0, 30.0])
+def test_jittered_timestamps_keep_the_stream_predicting(jitter_ms):
+    stream = _recorded_stream(EGO, PRED, 100, jitter_ms=jitter_ms, seed=3)[:N_TICKS]
+    f = PredictionFilter.from_pretrained(n_particles=100, seed=0).track(EGO, PRED)
+    steps, preds = [], 0
+    for _, z in stream:
+        r = f.update(z)
+        if r is not None:
+            steps.append(r)
+        p = f.predict()
+        if p is not None:
+            preds += 1
+            assert np.isfinite(p.pred_xy).all()
+    assert preds > 0.6 * N_TICKS and len(steps) >= 10
+    assert np.mean([r.ratio_updated for r in steps[1:]]) > 0.9
+    np.testing.assert_allclose(np.diff([r.t for r in steps]), 0.2, atol=1e-9)
