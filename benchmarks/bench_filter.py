@@ -1,6 +1,6 @@
 """Latency of one filter step at N = 1000, stage by stage, and the CVAE decoder's own forward pass.
 
-Run: ``python benchmarks/bench_filter.py [--horizon 3]``. Streams the first pairs of the
+Run: ``python benchmarks/bench_filter.py [--horizon 3] [--model FOLDER]``. Streams the first pairs of the
 embedded recording vehicle_tracks_033 with the ego's recorded future as the plan; medians over
 the steps (1 s: ``cvae-ft-1s`` with ``irl-ft``; 3 s: ``cvae-ft-3s`` with ``irl-ft-3s``). torch
 runs on one thread: on this 2-core machine a second thread makes the CVAE pass 50x slower when
@@ -31,13 +31,15 @@ N = 1000
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0])
-    three = ap.parse_args().horizon == 3.0
+    ap.add_argument("--model", help="CVAE folder (default: the shipped cvae-ft-1s or -3s)")
+    args = ap.parse_args()
+    three = args.horizon == 3.0
     torch.set_num_threads(1)
     rs = RouteSet.load(routeset_path("DR_USA_Roundabout_FT"))
     F = 15 if three else 5
     scenes = build_scenes([str(data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv")], rs,
                           Criteria(n_future=F))
-    pred = CVAEPredictor.load(models_dir() / ("cvae-ft-3s" if three else "cvae-ft-1s"))
+    pred = CVAEPredictor.load(args.model or models_dir() / ("cvae-ft-3s" if three else "cvae-ft-1s"))
     cost = CostModel.load(models_dir() / ("irl-ft-3s" if three else "irl-ft") / "cost.json")
     f = PredictionFilter(pred, cost, rs, n_particles=N, seed=0)
     windows = np.arange(min(60, scenes.n_windows))

@@ -109,7 +109,12 @@ class CVAEPredictor:
         """The model's :class:`~particlepred.learning.features.NoisePrior`, or None (a model of
         clean tracks, its prior the one KF in ``kf``)."""
         obj = self.meta.get("noise_prior")
-        return None if obj is None else NoisePrior.from_dict(obj)
+        if obj is None:
+            return None
+        cached = getattr(self, "_noise_cache", None)
+        if cached is None or cached[0] is not obj:  # parsed once per config, not once per step
+            self._noise_cache = cached = (obj, NoisePrior.from_dict(obj))
+        return cached[1]
 
     def sample(self, batch, routeset, n, generator, calibrated=True):
         """``n`` joint futures per window.
