@@ -12,10 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-MAX_COORD_M = 1e7  # m: map coordinates (UTM-like) are far below this; beyond it a value is garbage
-MAX_SPEED_MPS = 100.0  # m/s: no road vehicle here; a larger speed is a tracker fault
-MAX_SIZE_M = 50.0
+from particlepred.limits import MAX_COORD_M, MAX_SIZE_M, MAX_SPEED_MPS
 
 
 @dataclass(frozen=True)

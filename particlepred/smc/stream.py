@@ -20,7 +20,7 @@ from collections import deque
 
 import numpy as np
 
-from particlepred.adapters.observation import MAX_SPEED_MPS
+from particlepred.limits import MAX_SPEED_MPS
 from particlepred.scenes.dataset import KEYS, OPTIONAL, SceneSet
 
 DT = 0.2
