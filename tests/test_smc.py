@@ -636,7 +636,7 @@ def test_jittered_observations_are_interpolated_not_snapped():
     T = 1.5
     w = buf.window(1, 2, t=T)
     np.testing.assert_allclose(w.arrays["ego_xy"][0, :, 0], 10.0 * buf.grid(T), atol=1e-9)
-    np.testing.assert_allclose(buf.position_at(2, 1.234)[0], [12.34, 5.0], atol=1e-9)
+    np.testing.assert_allclose(buf.window(1, 2, t=1.734).arrays["pred_xy"][0, -1], [17.34, 5.0], atol=1e-9)
 
 
 @pytest.mark.parametrize("period_ms, n_min", [(17, 8), (400, 4)])

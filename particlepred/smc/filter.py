@@ -39,7 +39,6 @@ from particlepred.smc.resampling import ess, normalized, systematic
 from particlepred.smc.stream import DT, TIME_TOL_S
 
 
-
 @dataclass
 class StepResult:
     """What one step returns (pred trajectories are resampled, (N, F, 2))."""
@@ -157,7 +156,7 @@ class PredictionFilter:
         self.timings = {}  # seconds per stage of the last step, for benchmarks/bench_filter.py
         self.last = None  # the last StepResult
         self.pair, self.buffer = None, None  # set by track(); update(z) feeds the buffer
-        self._stepped = None  # the pair's observation times at the last update step
+        self._stepped = None  # the grid time of the stream's last model step (update)
         self.flags = deque(maxlen=1000)  # what was dropped or replaced (observations, plans), with why
 
     @classmethod
@@ -309,8 +308,7 @@ class PredictionFilter:
     def _assimilate_and_step(self, window, T, ego_plan):
         """One model step at grid time ``T``: the pred's position there scores the last
         prediction (with its nearest observation's covariance), then the set for after ``T``."""
-        got = self.buffer.position_at(self.pair[1], T)
-        cov = None if got is None else got[1]
+        cov = self.buffer.covariance_at(self.pair[1], T)  # the position itself is the window's last point
         if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
             self.flags.append(f"pred {self.pair[1]} at t={T}: covariance is not a finite 2x2 matrix, ignored")
             cov = None
@@ -356,13 +354,12 @@ class PredictionFilter:
             res.log_evidence = self.last.log_evidence
         return res
 
-    def step(self, scenes, w, ego_plan=None, obs_cov=None, obs_xy=None):
+    def step(self, scenes, w, ego_plan=None, obs_cov=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
 
         ``obs_cov`` (2, 2), the pred's position covariance from its tracker, is added when the
-        new observation is scored (:meth:`update` passes the Observation's own). ``obs_xy`` (2,)
-        is the pred's position at the last prediction's first step (default: the window's last
-        history point; :meth:`update` passes it interpolated at that time).
+        new observation (the window's last history point) is scored (:meth:`update` passes the
+        nearest Observation's own).
         """
         tick = [time.perf_counter()]
 
@@ -372,7 +369,7 @@ class PredictionFilter:
 
         m = self.model
         one, plan = self._checked(scenes, w, ego_plan)
-        obs = one.arrays["pred_xy"][0, scenes.n_hist - 1] if obs_xy is None else np.asarray(obs_xy, dtype=np.float64)
+        obs = one.arrays["pred_xy"][0, scenes.n_hist - 1]
         updated, log_l = False, (float("nan"), float("nan"))
         if self._previous is not None and np.isfinite(obs).all():
             log_l = m.score(self._previous, obs, obs_cov)

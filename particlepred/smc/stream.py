@@ -62,7 +62,8 @@ class ObservationBuffer:
             if self._jump is None or abs(ob.t - self._jump) > 1.0:
                 self._jump = ob.t
                 return f"track {ob.track_id} at t={ob.t}: {ob.t - self.latest:.0f} s ahead of the stream, dropped"
-        self._jump = None if problem is None else self._jump
+        if problem is None:
+            self._jump = None
         if problem is None and ob.t > self.latest:
             self.latest = ob.t
             # a track not seen for forget_s is gone: without this the buffer keeps every id it
@@ -72,10 +73,10 @@ class ObservationBuffer:
                 del self.tracks[tid]
         if problem is None:
             buf = self.tracks.setdefault(_key(ob.track_id), deque())
+            jump = np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y) if buf else 0.0
             if buf and ob.t <= buf[-1].t:
                 problem = f"time {ob.t} is not after {buf[-1].t}"
-            elif buf and np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y) > MAX_SPEED_MPS * (ob.t - buf[-1].t) + JUMP_SLACK_M:
-                jump = np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y)
+            elif buf and jump > MAX_SPEED_MPS * (ob.t - buf[-1].t) + JUMP_SLACK_M:
                 problem = f"implausible jump of {jump:.0f} m in {ob.t - buf[-1].t:.2f} s, dropped"
             else:
                 buf.append(ob)
@@ -124,13 +125,10 @@ class ObservationBuffer:
                 return None
         return out[:, :2], out[:, 2:], out_psi, [obs[j] for j in sorted(used)]
 
-    def position_at(self, track_id, t):
-        """The track's position at ``t`` (2,) and the nearest observation's covariance, or None."""
-        got = self._at(track_id, np.array([t]))
-        if got is None:
-            return None
-        near = min(got[3], key=lambda o: abs(o.t - t))
-        return got[0][0], near.covariance
+    def covariance_at(self, track_id, t):
+        """The covariance of the track's observation nearest ``t`` (None without one)."""
+        obs = self.tracks.get(_key(track_id))
+        return min(obs, key=lambda o: abs(o.t - t)).covariance if obs else None
 
     def ready(self, track_id, t=None):
         """Whether the track's history covers the grid ending at ``t`` (default: its last time)."""
