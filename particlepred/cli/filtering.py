@@ -115,7 +115,7 @@ def cmd_fit_regime(args):
     from particlepred.learning.features import kf_prior
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
-    from particlepred.smc.densities import calibrate_null_sigma
+    from particlepred.stats import rms_per_axis
     from particlepred.planning.density import fit_scale
     from particlepred.smc.regime import fit_regime
 
@@ -128,7 +128,7 @@ def cmd_fit_regime(args):
     if sc.n_windows == 0:
         raise ParticlepredError("no interacting pairs in the selected recordings")
     a, H, F = sc.arrays, sc.n_hist, pred.n_future
-    sigma = calibrate_null_sigma(kf_prior(sc, 0, F, pred.kf, pred.noise_prior)[0], a["pred_xy"][:, H : H + F])
+    sigma = rms_per_axis(kf_prior(sc, 0, F, pred.kf, pred.noise_prior)[0], a["pred_xy"][:, H : H + F])
     scale = fit_scale(cost, sc, rs)  # the rational density's spread, calibrated like the null's
     grid = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05)
     # INTERACTION's positions are smoothed: 1 mm of observation noise, added to any tracker's own

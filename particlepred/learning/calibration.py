@@ -30,7 +30,7 @@ import numpy as np
 
 from particlepred._atomic import atomic_path
 from particlepred.errors import DataError
-from particlepred.stats import CHI2_2_90, mahalanobis2
+from particlepred.stats import CHI2_2_90, mahalanobis2, rms_per_axis
 from particlepred.learning.features import ROLES
 
 FORMAT = "particlepred-calibration-1"
@@ -122,8 +122,8 @@ def fit_calibration(predictor, scenes, routeset, n_samples=100, seed=0):
         cal = Calibration(scale, np.ones((2, F)))
         xy = predictor.to_xy(cal.apply(out["sd"]), batch, routeset)
         scale = scale * np.stack([_scale_for(xy[:, :, j], truth[:, j]) for j in range(2)])
-    sigma = np.stack([np.sqrt(((kf_prior(scenes, j, F, predictor.kf, predictor.noise_prior)[0] - truth[:, j]) ** 2)
-                              .mean(axis=(0, 2))) for j in range(len(ROLES))])
+    sigma = np.stack([rms_per_axis(kf_prior(scenes, j, F, predictor.kf, predictor.noise_prior)[0], truth[:, j])
+                      for j in range(len(ROLES))])
     meta = {"n_windows": int(scenes.n_windows), "n_samples": int(n_samples), "seed": int(seed),
             "files": [os.path.basename(str(f)) for f in scenes.meta.get("files", [])]}
     if not (np.isfinite(scale).all() and math.isfinite(float(sigma.sum()))):

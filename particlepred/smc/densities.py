@@ -81,10 +81,3 @@ class NullDensity:
         so a draw is a smooth trajectory, not white noise around the mean."""
         eps = rng.standard_normal((n, 1, 2))
         return self.mean[None] + eps * self.sigma[None, :, None]
-
-
-def calibrate_null_sigma(pred_xy, gt_xy):
-    """σ_t per axis from a point predictor's residuals (W, F, 2) against the truth: its RMS
-    error per axis at each step (fit on validation windows)."""
-    r = np.asarray(pred_xy) - np.asarray(gt_xy)
-    return np.sqrt((r**2).mean(axis=(0, 2)))
