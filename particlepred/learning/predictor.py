@@ -18,6 +18,7 @@ import torch
 from particlepred._atomic import atomic_path
 from particlepred.errors import DataError
 from particlepred.kinematics import KFConfig
+from particlepred.learning.calibration import Calibration
 from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.features import ROLES, NoisePrior, build_batch
 
@@ -206,6 +207,4 @@ class CVAEPredictor:
                 y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
         meta = {k: v for k, v in cfg.items() if k not in ("format", "cvae", "kf")}
-        from particlepred.learning.calibration import Calibration
-
         return cls(model, x_mean, x_std, y_std, kf, meta, Calibration.load(folder, config.n_future))

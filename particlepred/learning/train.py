@@ -52,8 +52,10 @@ def _tune_kfs(scenes, n_future):
 NOISE_GRID_R = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)  # m: tracked histories want more than clean ones
 
 
-def _noise_prior(scenes, n_future):
-    """A KF per role and uncertainty level, each tuned on the training windows of its level."""
+def _noise_prior(scenes, n_future, fallback):
+    """A KF per role and uncertainty level, each tuned on the training windows of its level; a
+    level too rare for a role takes the nearest tuned one, and a role with none tuned takes its
+    ``fallback`` (the one KF tuned on all its windows)."""
     from particlepred.learning.features import NoisePrior
     from particlepred.scenes.dataset import pos_std
 
@@ -65,17 +67,15 @@ def _noise_prior(scenes, n_future):
         per = []
         for lv in levels:
             m = stds[j] == lv
-            if m.sum() < 50:  # too few windows of this level for this role: the nearest tuned one
+            if m.sum() < 50:  # too few windows of this level for this role
                 per.append(None)
                 continue
             cfg, _ = tune_kf(a[f"{role}_xy"][m, :H], a[f"{role}_v"][m, 0], a[f"{role}_xy"][m, H : H + n_future],
                              grid_r=NOISE_GRID_R)
             per.append(cfg)
         done = [k for k, c in enumerate(per) if c is not None]
-        if not done:  # no level with enough windows: the role's one KF, tuned on all of them
-            per, done = [_tune_kfs(scenes, n_future)[j]], [0]
-        kfs.append(tuple(per[k] if k < len(per) and per[k] is not None else per[min(done, key=lambda i: abs(i - k))]
-                         for k in range(len(levels))))
+        kfs.append(tuple(c if c is not None else per[min(done, key=lambda i: abs(i - k))] if done else fallback[j]
+                         for k, c in enumerate(per)))
     return NoisePrior(levels, tuple(kfs))
 
 
@@ -92,7 +92,7 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     H = train_scenes.n_hist
     F = train_scenes.arrays["ego_xy"].shape[1] - H
     kf = _tune_kfs(train_scenes, F)
-    noise = _noise_prior(train_scenes, F) if config.noise_aware else None
+    noise = _noise_prior(train_scenes, F, kf) if config.noise_aware else None
     # The frames of inference (routes from the 1 s history), not the driven routes: the
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
