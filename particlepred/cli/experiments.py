@@ -26,9 +26,19 @@ def _inputs(args):
     return rs, scenes, pred, cost
 
 
+def _outputs(out, args, plot=None):
+    """The result as ``--json`` and, with a plotting function, as ``--figure``."""
+    if args.json:
+        write_json(out, args.json)
+    if args.figure and plot is not None:
+        from particlepred.viz import save_figure
+
+        save_figure(plot(out), args.figure)
+
+
 def cmd_ratio_sweep(args):
     from particlepred.experiments.run import ratio_sweep
-    from particlepred.viz import plot_ratio_sweep, save_figure
+    from particlepred.viz import plot_ratio_sweep
 
     if args.stride and args.ego != "recorded":
         raise ParticlepredError("--stride selects recorded windows: add --ego recorded")
@@ -49,15 +59,12 @@ def cmd_ratio_sweep(args):
         print(f"  the scene where the CVAE collides most ({h['file']} ego {h['ego_id']} pred {h['pred_id']}, "
               f"ego speed {h['ego_speed']}): learned {h['collision_rate_learned']:.3f}; filter "
               + " ".join(f"{c:.3f}" for c in h["collision_rate"]))
-    if args.json:
-        write_json(out, args.json)
-    if args.figure:
-        save_figure(plot_ratio_sweep(out), args.figure)
+    _outputs(out, args, plot_ratio_sweep)
 
 
 def cmd_corner_cases(args):
     from particlepred.experiments.run import corner_cases
-    from particlepred.viz import plot_corner_cases, save_figure
+    from particlepred.viz import plot_corner_cases
 
     rs, scenes, pred, cost = _inputs(args)
     if args.cases == "real":
@@ -68,8 +75,7 @@ def cmd_corner_cases(args):
         print(f"real corner cases ({out['rule']}): {out['n_cases']} windows, the CVAE collides in "
               f"{out['n_cases_cvae_collides']}; filter above the CVAE there, by r: {out['n_cases_filter_above_cvae']}; "
               f"mean rates there {out['mean_rate_on_failed_cases']}")
-        if args.json:
-            write_json(out, args.json)
+        _outputs(out, args)
         return
     try:
         out = corner_cases(scenes, rs, pred, cost, rank=args.rank, n_particles=args.n_particles, seed=args.seed,
@@ -88,17 +94,14 @@ def cmd_corner_cases(args):
         print(f"  over all {s['n_scenes']} candidate scenes ({s['n_cases']} cases): CVAE collides in "
               f"{s['n_cases_cvae_collides']}, filter above CVAE in {s['n_cases_filter_above_cvae']}, "
               f"largest feasible-case filter rate by r {s['max_filter_rate_feasible_by_r']}")
-    if args.json:
-        write_json(out, args.json)
-    if args.figure:
-        save_figure(plot_corner_cases(out), args.figure)
+    _outputs(out, args, plot_corner_cases)
 
 
 def cmd_rho_study(args):
     """The end-of-stream ρ of every pair, as recorded and on streams the learned model generates."""
     from particlepred.experiments.streams import rho_study
     from particlepred.smc.filter import PredictionFilter
-    from particlepred.viz import plot_rho_study, save_figure
+    from particlepred.viz import plot_rho_study
 
     rs, scenes, pred, cost = _inputs(args)
     if scenes.n_windows == 0:
@@ -112,10 +115,7 @@ def cmd_rho_study(args):
                                     "p90": float(np.quantile(v, 0.9)), "mean": float(np.mean(v))}
         print(f"  {mode:>8}: final rho median {out[f'rho_final_{mode}']['median']:.3f} "
               f"[p10 {out[f'rho_final_{mode}']['p10']:.3f}, p90 {out[f'rho_final_{mode}']['p90']:.3f}] over {len(v)} pairs")
-    if args.json:
-        write_json(out, args.json)
-    if args.figure:
-        save_figure(plot_rho_study(out), args.figure)
+    _outputs(out, args, plot_rho_study)
 
 
 def add_parsers(sub, data_args, int_at_least):
