@@ -1,5 +1,6 @@
-"""Moments of sample sets and point predictors, shared by the models' calibration, the
-filter's null hypothesis and the metrics: a set's 90 % region, a predictor's RMS per axis."""
+"""Moments and densities of sample sets and point predictors, shared by the models'
+calibration, the filter's predictive densities and the metrics: a set's 90 % region, a
+predictor's RMS per axis, the 2-D Gaussian and its kernel density."""
 
 from __future__ import annotations
 
@@ -30,3 +31,33 @@ def rms_per_axis(pred_xy, truth_xy):
     """
     r = np.asarray(pred_xy, dtype=np.float64) - np.asarray(truth_xy, dtype=np.float64)
     return np.sqrt((r**2).mean(axis=(0, 2)))
+
+
+def gauss_logpdf(r, S):
+    """log N(r; 0, S) for residuals (..., 2) and a covariance (2, 2) or (..., 2, 2).
+
+    Examples
+    --------
+    >>> round(float(gauss_logpdf(np.zeros(2), np.eye(2))), 6) == round(-float(np.log(2 * np.pi)), 6)
+    True
+    """
+    m = np.einsum("...i,...ij,...j->...", r, np.linalg.inv(S), r)
+    return -0.5 * m - np.log(2 * np.pi) - 0.5 * np.log(np.linalg.det(S))
+
+
+def kde_logpdf(points, centres, weights, S):
+    """log Σ_k w_k N(p; c_k, S) of points (P, 2) under kernels at centres (K, 2) with weights
+    (K,) summing to 1 and one covariance S (2, 2): (P,), shifted by the nearest kernel so that
+    far points do not underflow.
+
+    Examples
+    --------
+    >>> c = np.zeros((3, 2))
+    >>> bool(np.isclose(kde_logpdf(np.zeros((1, 2)), c, np.full(3, 1 / 3), np.eye(2))[0], -np.log(2 * np.pi)))
+    True
+    """
+    r = np.asarray(points, dtype=np.float64)[:, None, :] - np.asarray(centres, dtype=np.float64)[None]
+    m = np.einsum("pki,ij,pkj->pk", r, np.linalg.inv(S), r)
+    lo = m.min(axis=1, keepdims=True)
+    return (np.log(np.exp(-0.5 * (m - lo)) @ weights) - 0.5 * lo[:, 0] - np.log(2 * np.pi)
+            - 0.5 * np.log(np.linalg.det(S)))

@@ -30,6 +30,7 @@ from particlepred.geometry.heading import path_heading
 from particlepred.geometry.footprint import min_gap
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
+from particlepred.stats import kde_logpdf
 
 METHODS = ("filter", "filter_learned_only", "filter_null_rational")
 
@@ -59,11 +60,7 @@ def horizon_nll(samples, truth, floor_m=0.01):
         pts = samples[:, t]
         n = len(np.unique(pts, axis=0))
         S = np.cov(pts.T) * n ** (-1.0 / 3.0) + floor_m**2 * np.eye(2)
-        r = truth[t] - pts
-        m = np.einsum("ki,ij,kj->k", r, np.linalg.inv(S), r)
-        lo = m.min()
-        out[t] = -(np.log(np.mean(np.exp(-0.5 * (m - lo)))) - 0.5 * lo - np.log(2 * np.pi)
-                   - 0.5 * np.log(np.linalg.det(S)))
+        out[t] = -kde_logpdf(truth[t][None], pts, np.full(len(pts), 1.0 / len(pts)), S)[0]
     return out
 
 

@@ -41,6 +41,7 @@ from particlepred.planning.cost import to_block
 from particlepred.planning.features import rollout_matrices
 from particlepred.planning.irl import positive_part
 from particlepred.planning.mpc import bounds, path_xy
+from particlepred.stats import gauss_logpdf
 
 
 @dataclass
@@ -142,9 +143,7 @@ class RationalDensity:
         S = np.broadcast_to(self.cov_sd[t], (len(sd), 2, 2)).copy()
         if obs_cov is not None:
             S += J @ np.asarray(obs_cov, dtype=np.float64) @ np.swapaxes(J, -1, -2)
-        r = sd - self.mean_sd[t]
-        m = np.einsum("ki,kij,kj->k", r, np.linalg.inv(S), r)
-        return -0.5 * m - np.log(2 * np.pi) - 0.5 * np.log(np.linalg.det(S)) + np.log(detj)
+        return gauss_logpdf(sd - self.mean_sd[t], S) + np.log(detj)
 
 
 @dataclass

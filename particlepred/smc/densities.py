@@ -21,12 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def _gauss_logpdf(r, S):
-    """log N(r; 0, S) for residuals (..., 2) and a covariance (2, 2) or (..., 2, 2)."""
-    Si = np.linalg.inv(S)
-    m = np.einsum("...i,...ij,...j->...", r, Si, r)
-    return -0.5 * m - np.log(2 * np.pi) - 0.5 * np.log(np.linalg.det(S))
+from particlepred.stats import gauss_logpdf, kde_logpdf
 
 
 @dataclass
@@ -49,14 +44,7 @@ class LearnedDensity:
         """Log density at step ``t`` (0-based) of points (P, 2) -> (P,)."""
         S = self.bandwidth_m**2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
         keep = self.weights > 0  # a zero-weight kernel adds nothing (and must not meet exp(+large) * 0)
-        w = self.weights[keep]
-        r = np.asarray(pts, dtype=np.float64)[:, None, :] - self.xy[None, keep, t]
-        Si = np.linalg.inv(S)
-        m = np.einsum("pki,ij,pkj->pk", r, Si, r)
-        # log Σ_k w_k exp(-m/2) / (2π sqrt|S|), shifted by the nearest sample for stability
-        lo = m.min(axis=1, keepdims=True)
-        return (np.log(np.exp(-0.5 * (m - lo)) @ w) - 0.5 * lo[:, 0] - np.log(2 * np.pi)
-                - 0.5 * np.log(np.linalg.det(S)))
+        return kde_logpdf(pts, self.xy[keep, t], self.weights[keep], S)
 
 
 @dataclass
@@ -74,7 +62,7 @@ class NullDensity:
 
     def logpdf_xy(self, t, pts, obs_cov=None):
         S = self.sigma[t] ** 2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
-        return _gauss_logpdf(np.asarray(pts, dtype=np.float64) - self.mean[t], S)
+        return gauss_logpdf(np.asarray(pts, dtype=np.float64) - self.mean[t], S)
 
     def sample(self, n, rng):
         """n trajectories (n, F, 2): one standard-normal offset per draw, scaled by each step's σ,
