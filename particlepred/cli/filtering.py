@@ -30,9 +30,7 @@ def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, qu
         chosen = pairs[np.argmax(counts)]
     ws = scenes.pair_windows(chosen)
     d = pretrained_settings(pred.n_future, filter_kw.get("rational", "irl"))
-    ratio = RegimePosterior(d["rho0"] if rho0 is None else rho0, d["switch_rate"] if switch_rate is None else switch_rate,
-                            concentration=d["concentration"] if concentration is None else concentration,
-                            forgetting=forgetting)
+    ratio = RegimePosterior.from_settings(d, rho0, switch_rate, concentration, forgetting=forgetting)
     f = PredictionFilter(pred, cost, rs, n_particles=n_particles, seed=seed, ratio=ratio, **filter_kw)
     results, who = stream_pair(f, scenes, ws, follows, switch_every, np.random.default_rng(seed + 1))
     steps = []

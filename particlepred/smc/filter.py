@@ -144,9 +144,7 @@ class PredictionFilter:
                                d.get("rational_scale") if rational_scale is None else rational_scale)
         self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
         self.n, self.weighting = n_particles, weighting
-        self.ratio = (RegimePosterior(d["rho0"], d["switch_rate"], dt=DT,
-                                      concentration=d["concentration"] if concentration is None else concentration)
-                      if ratio is None else ratio)
+        self.ratio = RegimePosterior.from_settings(d, concentration=concentration, dt=DT) if ratio is None else ratio
         self.resampler = resampler
         self.rng = np.random.default_rng(seed)
         self.torch_generator = torch.Generator().manual_seed(seed)

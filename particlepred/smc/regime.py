@@ -90,6 +90,14 @@ class RegimePosterior(GridSummary):
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
         self.reset()
 
+    @classmethod
+    def from_settings(cls, settings, rho0=None, switch_rate=None, concentration=None, **kw):
+        """The posterior of fitted ``settings`` (:func:`pretrained_settings`), each of ρ₀, λ and
+        the concentration overridden where given (not None); ``kw`` go to the constructor."""
+        pick = lambda v, key: settings[key] if v is None else v  # noqa: E731
+        return cls(pick(rho0, "rho0"), pick(switch_rate, "switch_rate"),
+                   concentration=pick(concentration, "concentration"), **kw)
+
     @property
     def eps(self):
         """Per-step redraw probability 1 − exp(−λ dt)."""
