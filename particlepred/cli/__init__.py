@@ -11,12 +11,15 @@ import argparse
 import os
 import sys
 
-from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _data_args, _int_at_least, _png
+from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _data_args, _float_in, _int_at_least, _png
 from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
 from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
 from particlepred.cli.models import cmd_calibrate, cmd_evaluate, cmd_fit_irl, cmd_train
 from particlepred.errors import ParticlepredError
 from particlepred.resources import models_dir
+from particlepred.smc.regime import MIN_SWITCH_RATE
+
+OBS_SIGMA = _float_in(0.0, 10.0)  # m: an observation noise floor
 
 
 def build_parser():
@@ -103,8 +106,8 @@ def build_parser():
                    help="score on histories as a KF tracker on positions with this noise (m) delivers them")
     p.add_argument("--filter-particles", type=_int_at_least(10, MAX_PARTICLES), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
-    p.add_argument("--obs-sigma", type=float, default=None,
-                   help="with --filter: observation noise floor, m (default: fitted)")
+    p.add_argument("--obs-sigma", type=OBS_SIGMA, default=None,
+                   help="with --filter: observation noise floor, m, in [0, 10] (default: fitted)")
     p.add_argument("--plan", choices=["recorded", "constant-speed"], default="recorded",
                    help="with --filter: the ego's plan, its recorded future (default) or holding its velocity")
     p.set_defaults(func=cmd_evaluate)
@@ -121,14 +124,15 @@ def build_parser():
     p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
     p.add_argument("--json", help="per-step history")
     p.add_argument("--figure", type=_png, help="PNG of the rho posterior along the stream")
-    p.add_argument("--forgetting", type=float, default=0.0,
+    p.add_argument("--forgetting", type=_float_in(0.0, 1.0, high_open=True), default=0.0,
                    help="forgetting of the propensity rho toward its prior per step, in [0, 1) (default 0)")
-    p.add_argument("--obs-sigma", type=float, default=None,
-                   help="observation noise floor added to each observation's covariance, m (default: fitted)")
-    p.add_argument("--rho0", type=float, default=None, help="prior mean of rho, in (0, 1) (default: fitted)")
-    p.add_argument("--switch-rate", type=float, default=None,
-                   help="mode switches per second, >= 0.05 (default: fitted)")
-    p.add_argument("--concentration", type=float, default=None,
+    p.add_argument("--obs-sigma", type=OBS_SIGMA, default=None,
+                   help="observation noise floor added to each observation's covariance, m, in [0, 10] (default: fitted)")
+    p.add_argument("--rho0", type=_float_in(0.0, 1.0, True, True), default=None,
+                   help="prior mean of rho, in (0, 1) (default: fitted)")
+    p.add_argument("--switch-rate", type=_float_in(MIN_SWITCH_RATE, 100.0), default=None,
+                   help=f"mode switches per second, in [{MIN_SWITCH_RATE}, 100] (default: fitted)")
+    p.add_argument("--concentration", type=_float_in(0.1, 1000.0), default=None,
                    help="a + b of the Beta prior on rho, in [0.1, 1000]; 2 with --rho0 0.5 is uniform (default: fitted)")
     p.add_argument("--weighting", choices=["mixture", "paper", "tempered", "copies"], default="mixture",
                    help="particle weights (default: target over proposal of the stated mixture)")
@@ -167,7 +171,10 @@ def build_parser():
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # a bad argument (argparse printed its line) or --help: a return code, not an exit
+        return exc.code if isinstance(exc.code, int) else 2
     args.argv = argv
     try:
         args.func(args)

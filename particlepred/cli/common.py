@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 
 from particlepred._atomic import atomic_path
@@ -61,6 +62,24 @@ def _int_at_least(low, high=MAX_INT):
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         if not (low <= value <= high):
             raise argparse.ArgumentTypeError(f"must be in [{low}, {high}], got {value}")
+        return value
+
+    return parse
+
+
+def _float_in(low, high, low_open=False, high_open=False):
+    """An argparse type: a finite float in [low, high] (open at an end where asked), so a value
+    out of range is refused in one line before any work."""
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        ok = math.isfinite(value) and (low < value if low_open else low <= value) and \
+            (value < high if high_open else value <= high)
+        if not ok:
+            span = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+            raise argparse.ArgumentTypeError(f"must be in {span}, got {text}")
         return value
 
     return parse

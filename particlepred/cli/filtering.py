@@ -58,7 +58,6 @@ def cmd_stream(args):
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
-    from particlepred.smc.regime import MIN_SWITCH_RATE
     from particlepred.viz import plot_rho_history, save_figure
 
     pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
@@ -76,16 +75,6 @@ def cmd_stream(args):
             assert len(pair) == 2
         except (ValueError, AssertionError):
             raise ParticlepredError(f"--pair {args.pair!r}: expected EGO,PRED track ids") from None
-    if not (0.0 <= args.forgetting < 1.0):
-        raise ParticlepredError(f"--forgetting must be in [0, 1), got {args.forgetting}")
-    if args.obs_sigma is not None and not (np.isfinite(args.obs_sigma) and 0 <= args.obs_sigma <= 10):
-        raise ParticlepredError(f"--obs-sigma must be in [0, 10] m, got {args.obs_sigma}")
-    if args.rho0 is not None and not (0.0 < args.rho0 < 1.0):
-        raise ParticlepredError(f"--rho0 must be in (0, 1), got {args.rho0}")
-    if args.switch_rate is not None and not (np.isfinite(args.switch_rate) and MIN_SWITCH_RATE <= args.switch_rate <= 100):
-        raise ParticlepredError(f"--switch-rate must be in [{MIN_SWITCH_RATE}, 100] per second, got {args.switch_rate}")
-    if args.concentration is not None and not (np.isfinite(args.concentration) and 0.1 <= args.concentration <= 1000):
-        raise ParticlepredError(f"--concentration must be in [0.1, 1000], got {args.concentration}")
     out, posts = _stream_pair(scenes, rs, pred, cost, pair, args.n_particles, args.seed, forgetting=args.forgetting,
                               rho0=args.rho0, switch_rate=args.switch_rate, concentration=args.concentration,
                               follows=args.pred_follows,

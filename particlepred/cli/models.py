@@ -116,8 +116,6 @@ def cmd_evaluate(args):
         check_horizons(cost_model, pred, args)
     if args.filter and not args.irl:
         raise ParticlepredError("--filter needs the IRL cost: add --irl")
-    if args.obs_sigma is not None and not (np.isfinite(args.obs_sigma) and 0 <= args.obs_sigma <= 10):
-        raise ParticlepredError(f"--obs-sigma must be in [0, 10] m, got {args.obs_sigma}")
     if args.card and args.tracker_noise:
         raise ParticlepredError("--card records the model's clean-track metrics: drop --tracker-noise")
     rs = _load_routes(args)

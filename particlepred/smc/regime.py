@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.stats import beta as beta_dist
 
 from particlepred.smc.ratio import GridSummary
 
@@ -85,6 +84,8 @@ class RegimePosterior(GridSummary):
         # each cell's prior mass from the Beta's CDF: its density is infinite at 0 or 1 when
         # a or b < 1, which a density read at the cell centres would miss
         edges = np.linspace(0.0, 1.0, n_grid + 1)
+        from scipy.stats import beta as beta_dist  # here, not at import: scipy.stats takes ~1 s to load
+
         prior = np.diff(beta_dist.cdf(edges, rho0 * concentration, (1 - rho0) * concentration))
         self.prior_rho = prior / prior.sum()
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
