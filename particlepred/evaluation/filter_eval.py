@@ -26,8 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.evaluation.metrics import coverage90, energy_score, min_ade_fde, rmse_table
-from particlepred.geometry.heading import path_heading
-from particlepred.geometry.footprint import min_gap
+from particlepred.scenes.summary import recorded_gap
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
 from particlepred.stats import kde_logpdf
@@ -167,10 +166,7 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
                 rows["rho"].append(r.rho_mean)
                 rows["share"].append(r.rational_share)
                 if name == methods[0]:  # the same windows for every method
-                    g = min_gap(gt, path_heading(a["pred_xy"][w, H - 1 : H + F], a["pred_psi"][w, H - 1]),
-                                *a["pred_dims"][w], a["ego_xy"][w, H : H + F],
-                                path_heading(a["ego_xy"][w, H - 1 : H + F], a["ego_psi"][w, H - 1]), *a["ego_dims"][w])
-                    inter.append(bool(g < 3.0 or r.collision_rate_learned > 0))
+                    inter.append(bool(recorded_gap(scenes, w, F) < 3.0 or r.collision_rate_learned > 0))
             log_l[name].append(np.array(seq).reshape(-1, 2).tolist())
         if interacting is None:
             interacting = np.array(inter, bool)

@@ -178,16 +178,13 @@ def real_cases(scenes, routeset, predictor, cost_model, r_values=(0.0, 1.0, 2.0)
     """Corner cases from real windows, chosen without the MPC's bounds: every window whose
     recorded futures come within ``gap_m`` (footprint gap) of each other, with the recorded ego
     future as the plan; the CVAE's and the filter's collision rates with that plan per r."""
-    from particlepred.geometry.heading import path_heading
-    from particlepred.geometry.footprint import min_gap
+    from particlepred.scenes.summary import recorded_gap
 
     a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
     filt = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=seed, **filter_kw)
     cases = []
     for w in range(scenes.n_windows):
-        g = float(min_gap(a["pred_xy"][w, H : H + F], path_heading(a["pred_xy"][w, H - 1 : H + F], a["pred_psi"][w, H - 1]),
-                          *a["pred_dims"][w], a["ego_xy"][w, H : H + F],
-                          path_heading(a["ego_xy"][w, H - 1 : H + F], a["ego_psi"][w, H - 1]), *a["ego_dims"][w]))
+        g = recorded_gap(scenes, w, F)
         if g >= gap_m:
             continue
         steps = _steps(filt, scenes, w, a["ego_xy"][w, H : H + F], r_values, seed)

@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.geometry.footprint import min_gap
+from particlepred.geometry.heading import path_heading
 from particlepred.geometry.route_posterior import route_posterior
+
+
+def recorded_gap(scenes, w, n_future):
+    """The smallest footprint gap (m) between the pair's recorded futures over the next
+    ``n_future`` steps of window ``w``, each heading along its own path from the current one."""
+    a, H, F = scenes.arrays, scenes.n_hist, n_future
+    heading = {r: path_heading(a[f"{r}_xy"][w, H - 1 : H + F], a[f"{r}_psi"][w, H - 1]) for r in ("pred", "ego")}
+    return float(min_gap(a["pred_xy"][w, H : H + F], heading["pred"], *a["pred_dims"][w],
+                         a["ego_xy"][w, H : H + F], heading["ego"], *a["ego_dims"][w]))
 
 
 def _unique_points(scenes, role):
