@@ -30,7 +30,8 @@ def build_parser():
 
     p = sub.add_parser("refpaths", help="build and refine the reference paths of a roundabout")
     _data_args(p)
-    p.add_argument("--out", required=True, help="route set file (.npz)")
+    p.add_argument("--out", required=True,
+                   help="route set file (.npz); its descriptor (.json, with the file's SHA-256) is written beside it")
     p.add_argument("--json", help="write a JSON report here")
     p.set_defaults(func=cmd_refpaths)
 
@@ -176,8 +177,11 @@ def main(argv=None):
     except SystemExit as exc:  # a bad argument (argparse printed its line) or --help: a return code, not an exit
         return exc.code if isinstance(exc.code, int) else 2
     args.argv = argv
+    from particlepred._interrupt import handling
+
     try:
-        args.func(args)
+        with handling(f"particlepred {args.command}: interrupted"):  # a real Ctrl-C: one line, exit 130
+            args.func(args)
     except (ParticlepredError, OSError) as exc:
         print(f"particlepred {args.command}: error: {exc}", file=sys.stderr)
         return 2

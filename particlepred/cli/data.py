@@ -16,8 +16,7 @@ def cmd_refpaths(args):
     map_path, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
     rs = fit_routeset(map_path, files, args.scenario)
-    rs.save(args.out)
-    report = {"scenario": rs.scenario, "n_routes": len(rs), "tau": rs.tau, "meta": rs.meta}
+    report = rs.save(args.out)  # also written beside --out; it records the .npz's SHA-256
     if args.json:
         write_json(report, args.json)
     print(f"{rs.scenario}: {len(rs)} routes refined on {len(files)} recordings, tau = {rs.tau:.3f} m -> {args.out}")
@@ -63,36 +62,43 @@ def cmd_demo(args):
     acc, ahead = s["route_top1_accuracy"], s["route_top1_accuracy_ahead"]
     print(f"  route top-1 (full route): ego {acc['ego']:.3f}, pred {acc['pred']:.3f}; "
           f"(route ahead): ego {ahead['ego']:.3f}, pred {ahead['pred']:.3f}")
-    os.makedirs(args.out_dir, exist_ok=True)
-    if scenes.n_windows:
-        # The window where ego and pred are closest in arrival time: the most interactive one.
-        w = int(abs(scenes.t_ego - scenes.t_pred).argmin())
-        fig = plot_roundabout_scene(load_map(map_path), rs, scenes, w,
-                                    title=f"{scenes.meta['files'][scenes.file[w]]}: ego {scenes.ego_id[w]}, pred {scenes.pred_id[w]}")
-        out = os.path.join(args.out_dir, "scene.png")
-        save_figure(fig, out)
-        print(f"  figure: {out}")
-    write_json(s, os.path.join(args.out_dir, "summary.json"))
-    print(f"  summary: {os.path.join(args.out_dir, 'summary.json')}")
-    from particlepred.learning.predictor import CVAEPredictor
-    from particlepred.planning.irl import CostModel
-    from particlepred.resources import models_dir
-    from particlepred.viz import plot_rho_history
-
     from pathlib import Path
+
+    from particlepred._interrupt import staged_dir
+    from particlepred.resources import models_dir
 
     model = Path(args.model) if args.model else models_dir() / "cvae-ft-1s"
     cost = Path(args.irl) if args.irl else models_dir() / "irl-ft" / "cost.json"
     for given, path in ((args.model, model), (args.irl, cost)):
         if given and not path.exists():
             raise ParticlepredError(f"{path}: no such model")
-    if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and model.exists() and cost.exists():
-        first = scenes.subset_files(scenes.meta["files"][:1])
-        print(f"prediction filter (N = 1000) along the longest pair of {first.meta['files'][0]}, ego plan = its recorded future:")
-        out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), CostModel.load(cost))
-        write_json(out, os.path.join(args.out_dir, "stream.json"))
-        if args.json:
-            write_json(out, args.json)
-        fig = plot_rho_history(out["steps"], posteriors=posts, title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}")
-        save_figure(fig, os.path.join(args.out_dir, "rho.png"))
-        print(f"  rho posterior figure: {os.path.join(args.out_dir, 'rho.png')}")
+
+    streamed = None
+    # every figure and JSON lands at once, when the demo has finished (an interrupt leaves none)
+    with staged_dir(args.out_dir) as stage:
+        if scenes.n_windows:
+            # The window where ego and pred are closest in arrival time: the most interactive one.
+            w = int(abs(scenes.t_ego - scenes.t_pred).argmin())
+            fig = plot_roundabout_scene(load_map(map_path), rs, scenes, w,
+                                        title=f"{scenes.meta['files'][scenes.file[w]]}: ego {scenes.ego_id[w]}, pred {scenes.pred_id[w]}")
+            out = os.path.join(args.out_dir, "scene.png")
+            save_figure(fig, os.path.join(stage, "scene.png"))
+            print(f"  figure: {out}")
+        write_json(s, os.path.join(stage, "summary.json"))
+        print(f"  summary: {os.path.join(args.out_dir, 'summary.json')}")
+        from particlepred.learning.predictor import CVAEPredictor
+        from particlepred.planning.irl import CostModel
+        from particlepred.viz import plot_rho_history
+
+        if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and model.exists() and cost.exists():
+            first = scenes.subset_files(scenes.meta["files"][:1])
+            print(f"prediction filter (N = 1000) along the longest pair of {first.meta['files'][0]}, ego plan = its recorded future:")
+            out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), CostModel.load(cost))
+            write_json(out, os.path.join(stage, "stream.json"))
+            streamed = out
+            fig = plot_rho_history(out["steps"], posteriors=posts, title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}")
+            save_figure(fig, os.path.join(stage, "rho.png"))
+            print(f"  rho posterior figure: {os.path.join(args.out_dir, 'rho.png')}")
+    if args.json and streamed is not None:
+        write_json(streamed, args.json)
+

@@ -60,8 +60,11 @@ def cmd_train(args):
         n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance, tracker_noise_m=args.tracker_noise,
         command="particlepred " + " ".join(args.argv),
     )
-    pred.save(args.out)
-    write_card(args.out, pred)
+    from particlepred._interrupt import staged_dir
+
+    with staged_dir(args.out) as tmp:  # the model folder appears whole, or not at all
+        pred.save(tmp)
+        write_card(tmp, pred, name=os.path.basename(os.path.normpath(args.out)))
     print(f"trained {hist['epochs_run']} epochs in {hist['seconds']:.0f} s (best {hist['best_epoch']}), "
           f"{tr.n_windows} train / {va.n_windows} val windows -> {args.out}")
 

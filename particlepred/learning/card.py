@@ -45,13 +45,14 @@ def _probabilistic_rows(result):
     return rows
 
 
-def write_card(folder, predictor, result=None, eval_command=None):
-    """(Re)write ``folder/README.md``; with ``result`` (from ``evaluate``) it includes the metrics."""
+def write_card(folder, predictor, result=None, eval_command=None, name=None):
+    """(Re)write ``folder/README.md``; with ``result`` (from ``evaluate``) it includes the metrics.
+    ``name`` titles the card (default: the folder's name; a staged folder passes the final one)."""
     meta = predictor.meta
     c = predictor.model.config
     h = meta.get("history", {})
     lines = [
-        f"# {os.path.basename(os.path.normpath(folder))} — model card",
+        f"# {name or os.path.basename(os.path.normpath(folder))} — model card",
         "",
         f"CVAE over the joint (pred, ego) future, {meta.get('horizon_s', c.n_future * 0.2):g} s at 5 Hz from 1 s of history,"
         " decoding Frenet residuals on filterpy's constant-acceleration KF (`particlepred/learning/`).",
