@@ -253,7 +253,7 @@ def test_stream_closed_loop_tells_the_hypotheses_apart(tmp_path):
 
     The clean-track model: there the two hypotheses' 0.2 s densities are apart. With the
     default noise-aware model they overlap so much on these smoothed tracks that the mode needs
-    about 14 rational steps to notice (README, "Identifiability")."""
+    about 14 rational steps to notice (docs/experiments.md, "Identifiability")."""
     from particlepred.resources import models_dir
 
     base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s-clean"),

@@ -7,7 +7,7 @@ the surrounding vehicles as a set); Y the joint future residual in (s, d), norma
 coordinate. The surrounding vehicles go through a shared per-vehicle MLP and a masked max-pool
 (a permutation-invariant set encoder), so their number and order do not matter; dropout
 regularises, because a naive interaction input overfits at 1 s (measured in the project's
-design notes, and again here: see the README). Only the decoder
+design notes, and again here: see docs/learning.md, "Surrounding vehicles"). Only the decoder
 runs at test time, with z ~ N(0, I) drawn from the caller's ``torch.Generator``.
 """
 

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from particlepred.errors import DataError
 from particlepred.planning.density import RationalDensity, RationalMixture, candidate_routes
 from particlepred.planning.mpc import MPC
 from particlepred.smc.densities import LearnedDensity, NullDensity
@@ -56,6 +57,28 @@ def _shifted(u):
     """A previous optimum shifted by one step, its last control repeated (the MPC drops it for
     zero controls when it is infeasible from the new state)."""
     return None if u is None else np.concatenate([u[1:], u[-1:]], 0)
+
+
+def check_artifacts(predictor, cost_model, routeset):
+    """Refuse artifacts that do not belong together, with one line naming both (a
+    :class:`~particlepred.errors.DataError`): the model, the cost and the route set of one
+    scenario, one time step and one horizon. The SR route set under the FT model would
+    otherwise run, 18x less accurate at 0.2 s, with an MPC fallback every few steps.
+
+    Artifacts that do not record their scenario (made by hand, or older) are let through on
+    that count.
+    """
+    where = {"the route set": getattr(routeset, "scenario", None),
+             "the CVAE": getattr(predictor, "meta", {}).get("scenario"),
+             "the cost": getattr(cost_model, "meta", {}).get("scenario")}
+    known = {k: v for k, v in where.items() if v}
+    if len(set(known.values())) > 1:
+        raise DataError("artifacts of different scenarios: " + ", ".join(f"{k} is for {v!r}" for k, v in known.items()))
+    if cost_model.n_steps != predictor.n_future:
+        raise DataError(f"the cost plans {cost_model.n_steps} steps, the CVAE predicts {predictor.n_future}")
+    kf_dt = {float(k.dt) for k in getattr(predictor, "kf", ())}
+    if kf_dt and any(abs(d - float(cost_model.dt)) > 1e-9 for d in kf_dt):
+        raise DataError(f"time steps differ: the CVAE's prior steps {sorted(kf_dt)} s, the cost {cost_model.dt} s")
 
 
 @dataclass
@@ -126,8 +149,7 @@ class PairModel:
             raise ValueError(f"rational must be one of {RATIONALS}, got {rational!r}")
         if not (np.isfinite(temperature) and temperature > 0):
             raise ValueError(f"temperature must be finite and > 0, got {temperature!r}")
-        if cost_model.n_steps != predictor.n_future:
-            raise ValueError(f"the cost plans {cost_model.n_steps} steps, the CVAE predicts {predictor.n_future}")
+        check_artifacts(predictor, cost_model, routeset)
         if not (int(min_survivors) >= 1 and int(n_particles) >= int(min_survivors)):
             raise ValueError(f"need 1 <= min_survivors <= n_particles, got {min_survivors!r} and {n_particles!r}")
         if not (np.isfinite(bandwidth_m) and bandwidth_m > 0 and np.isfinite(obs_floor_m) and obs_floor_m >= 0):

@@ -1,0 +1,50 @@
+"""Artifacts that do not belong together are refused in the API, in one line, before any step."""
+
+import copy
+
+import pytest
+
+from particlepred.errors import DataError
+from particlepred.geometry.routeset import RouteSet
+from particlepred.learning.predictor import CVAEPredictor
+from particlepred.planning.costmodel import CostModel
+from particlepred.resources import models_dir, routeset_path
+from particlepred.smc.filter import PredictionFilter
+
+
+@pytest.fixture(scope="module")
+def parts():
+    return (CVAEPredictor.load(models_dir() / "cvae-ft-1s"), CostModel.load(models_dir() / "irl-ft" / "cost.json"),
+            RouteSet.load(routeset_path("DR_USA_Roundabout_FT")))
+
+
+def test_the_sr_route_set_under_the_ft_model_is_refused(parts):
+    pred, cost, _ = parts
+    sr = RouteSet.load(routeset_path("DR_USA_Roundabout_SR"))
+    with pytest.raises(DataError) as err:
+        PredictionFilter(pred, cost, sr, n_particles=50)
+    msg = str(err.value)
+    assert "\n" not in msg and "'DR_USA_Roundabout_SR'" in msg and "'DR_USA_Roundabout_FT'" in msg
+
+
+def test_a_cost_of_another_scenario_or_time_step_is_refused(parts):
+    pred, cost, rs = parts
+    other = copy.deepcopy(cost)
+    other.meta["scenario"] = "DR_CHN_Roundabout_LN"
+    with pytest.raises(DataError, match="the cost is for 'DR_CHN_Roundabout_LN'"):
+        PredictionFilter(pred, other, rs, n_particles=50)
+    slow = copy.deepcopy(cost)
+    slow.dt = 0.1
+    with pytest.raises(DataError, match="time steps differ"):
+        PredictionFilter(pred, slow, rs, n_particles=50)
+
+
+def test_the_3s_cost_under_the_1s_model_is_refused(parts):
+    pred, _, rs = parts
+    with pytest.raises(DataError, match="the cost plans 15 steps, the CVAE predicts 5"):
+        PredictionFilter(pred, CostModel.load(models_dir() / "irl-ft-3s" / "cost.json"), rs, n_particles=50)
+
+
+def test_matching_artifacts_pass(parts):
+    pred, cost, rs = parts
+    assert PredictionFilter(pred, cost, rs, n_particles=50).model.predictor is pred
