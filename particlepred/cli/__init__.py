@@ -155,8 +155,10 @@ def build_parser():
     p.set_defaults(func=cmd_fit_regime)
 
     from particlepred.cli.experiments import add_parsers
+    from particlepred.cli.predict import add_parser as add_predict
 
     add_parsers(sub, _data_args, _int_at_least)
+    add_predict(sub, _data_args, _int_at_least, MAX_PARTICLES, MAX_SEED)
 
     p = sub.add_parser("demo", help="run on the embedded recordings and write figures")
     _data_args(p, required=False)

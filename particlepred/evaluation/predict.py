@@ -1,0 +1,120 @@
+"""``particlepred predict --format interpret``: every case of the given recordings predicted by the
+filter, written in the INTERPRET submission format, and scored beside the CVAE alone, KF-CA and
+constant velocity (:mod:`~particlepred.evaluation.interpret` has the format and the metrics).
+
+The filter streams each (ego, pred) pair's windows in time order, as it would run online, with
+a seed per pair (:func:`~particlepred.evaluation.filter_eval.pair_seed`), so a stride gives the
+same numbers for the same pair. ``conditional``: the ego's recorded future is its plan; without
+it the ego's own predicted marginal stands in. The CVAE alone is unconditioned, its N samples
+reduced to six modalities the same way; KF-CA (the model's own prior) and constant velocity
+(the recorded velocity at t0) are one modality each.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from particlepred.evaluation.filter_eval import pair_seed
+from particlepred.evaluation.interpret import case_frames, case_metrics, select_modes, summarise, to_10hz
+from particlepred.learning.features import kf_prior
+from particlepred.smc.filter import PredictionFilter
+
+METHODS = ("particlepred", "cvae", "kf_ca", "cv")
+CHUNK = 64  # windows per CVAE pass: N samples of each in memory at once
+
+
+def _cases(scenes, recordings, n_frames):
+    """Per window: (recording name, 10 Hz target rows) or None where the recording does not hold
+    the target at t0 and at every frame of the case."""
+    a, out = scenes.arrays, []
+    for w in range(scenes.n_windows):
+        name = scenes.meta["files"][a["file"][w]]
+        tr = recordings[name].tracks.get(int(a["pred_id"][w]))
+        rows = None if tr is None else case_frames(tr, int(a["t0"][w]), n_frames)
+        out.append(None if rows is None else (name, tr, rows))
+    return out
+
+
+def predict_cases(predictor, cost_model, scenes, routeset, recordings, conditional=True, n_particles=1000, seed=0,
+                  pair_stride=1, **filter_kw):
+    """Predict and score every case.
+
+    Parameters
+    ----------
+    predictor, cost_model, routeset
+        The CVAE, the IRL cost of its horizon and the route set.
+    scenes : SceneSet
+        Windows with their recorded futures (:func:`~particlepred.scenes.build.build_scenes`).
+    recordings : dict
+        ``{name: Recording}`` at 10 Hz (:func:`~particlepred.io.read_tracks`), the ground truth.
+    conditional : bool
+        The ego's recorded future as its plan.
+
+    Returns
+    -------
+    rows : list of dict
+        The submission's rows (:data:`~particlepred.evaluation.interpret.COLUMNS`).
+    result : dict
+        ``n_cases``, ``n_windows_skipped`` (the recording lacks the target somewhere in the case),
+        ``methods`` (minADE, minFDE, MR per method) and ``by_scenario``.
+    """
+    a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
+    n10 = 2 * F
+    cases = _cases(scenes, recordings, n10)
+    last = a["pred_xy"][:, H - 1]
+    per = {m: {} for m in METHODS}  # window -> modes (K, 2F, 2)
+    pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
+    chosen = []
+    for pk in pairs:
+        ws = scenes.pair_windows(pk)
+        ps = pair_seed(seed, pk)
+        rng = np.random.default_rng(ps)
+        f = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=ps, **filter_kw)
+        for k, w in enumerate(ws):
+            if k and a["t0"][w] - a["t0"][ws[k - 1]] != 2:  # not the next 0.2 s: the stream restarts
+                f.reset()
+            r = f.step(scenes, w, ego_plan=a["ego_xy"][w, H : H + F] if conditional else None)
+            if cases[w] is not None:
+                per["particlepred"][w] = select_modes(to_10hz(r.pred_xy, last[w]), np.ones(len(r.pred_xy)), rng)[0]
+                chosen.append(w)
+    chosen = np.array(sorted(chosen), dtype=int)
+    # the CVAE alone, unconditioned: its samples reduced to six modalities the same way
+    for lo in range(0, len(chosen), CHUNK):
+        ws = chosen[lo : lo + CHUNK]
+        sub = scenes.take(ws)
+        batch = predictor.batch(sub, routeset, "posterior", targets=False)
+        out = predictor.sample(batch, routeset, n_particles, torch.Generator().manual_seed(int(seed) + lo))
+        for j, w in enumerate(ws):
+            rng = np.random.default_rng(pair_seed(seed, scenes.pair_keys()[w]) + int(a["t0"][w]))
+            per["cvae"][w] = select_modes(to_10hz(out["xy"][j, :, 0], last[w]), np.ones(n_particles), rng)[0]
+    if len(chosen):
+        kf = kf_prior(scenes.take(chosen), 0, F, predictor.kf, predictor.noise_prior)[0]
+        dt10 = 0.1 * np.arange(1, n10 + 1)
+        for j, w in enumerate(chosen):
+            per["kf_ca"][w] = to_10hz(kf[j], last[w])[None]
+            _, tr, rows = cases[w]
+            i0 = rows[0] - 1  # the target's row at t0
+            per["cv"][w] = (tr.xy[i0] + tr.vxy[i0] * dt10[:, None])[None]
+    rows, scores = [], {m: [] for m in METHODS}
+    case_id = {}
+    for w in chosen:
+        name, tr, idx = cases[w]
+        gt, psi, v = tr.xy[idx], float(tr.psi[idx[-1]]), float(np.hypot(*tr.vxy[idx[-1]]))
+        for m in METHODS:
+            scores[m].append(case_metrics(per[m][w], gt, psi, v))
+        cid = case_id.setdefault(name, 0)
+        case_id[name] = cid + 1
+        modes = per["particlepred"][w]
+        for t, i in enumerate(idx):
+            row = {"recording": name, "case_id": cid, "track_id": int(tr.track_id), "frame_id": int(tr.frame[i]),
+                   "timestamp_ms": int(round(tr.t[i] * 1000)), "ego_id": int(a["ego_id"][w])}
+            for k in range(modes.shape[0]):
+                row[f"x{k + 1}"], row[f"y{k + 1}"] = float(modes[k, t, 0]), float(modes[k, t, 1])
+            rows.append(row)
+    methods = {m: summarise(scores[m]) for m in METHODS}
+    scenario = scenes.meta.get("scenario", "unknown")
+    n_windows = int(sum(len(scenes.pair_windows(pk)) for pk in pairs))
+    return rows, {"n_cases": int(len(chosen)), "n_windows_skipped": n_windows - int(len(chosen)),
+                  "horizon_s": round(F * 0.2, 6), "conditional": bool(conditional), "methods": methods,
+                  "by_scenario": {scenario: methods}}
