@@ -15,3 +15,8 @@ class DataError(ParticlepredError, ValueError):
 
 class MapError(ParticlepredError, ValueError):
     """A Lanelet2 map is missing, unreadable or unusable."""
+
+
+class OutputError(ParticlepredError, OSError):
+    """An output (report, figure, artifact) cannot be written: a directory, a full disk, no
+    permission. Also an :class:`OSError`, so code that caught the underlying error still does."""

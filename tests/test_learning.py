@@ -248,6 +248,16 @@ def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_p
     assert "\n" not in str(exc.value)
 
 
+def rehash(folder):
+    """Record the SHA-256 of a rewritten weights.pt, as a saver would: a bad model that passes
+    the checksum must still be refused by the checks behind it."""
+    from particlepred._integrity import sha256_file
+
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["weights_sha256"] = sha256_file(folder / "weights.pt")
+    (folder / "config.json").write_text(json.dumps(cfg))
+
+
 def test_non_finite_or_zero_scaled_weights_are_refused(tiny, tmp_path):
     pred, _ = tiny
     folder = tmp_path / "m"
@@ -256,11 +266,13 @@ def test_non_finite_or_zero_scaled_weights_are_refused(tiny, tmp_path):
     key = next(k for k in state if k.startswith("model."))
     state[key] = state[key] * float("nan")
     torch.save(state, folder / "weights.pt")
+    rehash(folder)
     with pytest.raises(DataError, match="non-finite"):
         CVAEPredictor.load(folder)
     pred.save(folder)
     state = torch.load(folder / "weights.pt", weights_only=True)
     state["x_std"] = state["x_std"] * 0
     torch.save(state, folder / "weights.pt")
+    rehash(folder)
     with pytest.raises(DataError, match="scales must be > 0"):
         CVAEPredictor.load(folder)

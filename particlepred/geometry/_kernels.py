@@ -1,7 +1,8 @@
 """numba kernels behind :mod:`particlepred.geometry.frenet` and the DTW route posterior.
 
 Imported lazily (first conversion, first DTW) so that ``import particlepred`` never pays
-numba's start-up. ``cache=True`` keeps the compiled code between processes.
+numba's start-up. ``cache=CACHE`` keeps the compiled code between processes (where no cache
+folder is writable at all, :mod:`particlepred._numba_cache` says to compile uncached).
 
 The reference path is a polyline ``P`` (M, 2) with cumulative arc length ``s`` (M,) and a
 heading ``theta`` (M,) sampled at the same vertices (unwrapped, so it interpolates linearly).
@@ -20,10 +21,15 @@ Beyond the two ends the path continues as a straight line along its end headings
 import numpy as np
 from numba import njit
 
+from particlepred._numba_cache import cache_for
+
+# before the first @njit: on a read-only install numba would otherwise refuse cache=True
+CACHE = cache_for(__file__)
+
 COARSE = 8
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
     """f(u) and f'(u) on one segment, u in [0, h] measured from its first vertex."""
     w = dth / h if h > 0.0 else 0.0
@@ -38,7 +44,7 @@ def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
     return f, fp
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _root_on_segment(P, S, TH, i, x, y):
     """(found, s, d) for the foot point of (x, y) on segment i, if it has one."""
     h = S[i + 1] - S[i]
@@ -71,7 +77,7 @@ def _root_on_segment(P, S, TH, i, x, y):
     return True, S[i] + u, -(x - px) * np.sin(ang) + (y - py) * np.cos(ang)
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _project_one(P, S, TH, x, y):
     M = P.shape[0]
     # Coarse-to-fine nearest vertex. Every vertex has a coarse vertex within COARSE // 2
@@ -123,7 +129,7 @@ def _project_one(P, S, TH, x, y):
     return S[k] + rx * tx + ry * ty, -rx * ty + ry * tx
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def to_frenet(P, S, TH, xy):
     """(K, 2) Cartesian points -> (K,) s and (K,) d on the path."""
     K = xy.shape[0]
@@ -138,7 +144,7 @@ def to_frenet(P, S, TH, xy):
     return s, d
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def to_cartesian(P, S, TH, s, d):
     """(K,) s, d -> (K, 2) Cartesian points and (K,) path heading at s."""
     K = s.shape[0]
@@ -175,7 +181,7 @@ def to_cartesian(P, S, TH, s, d):
     return out, head
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def subsequence_dtw(q, r):
     """Open-begin, open-end, asymmetric DTW of a query q (n, 2) against a reference r (m, 2).
 
@@ -206,7 +212,7 @@ def subsequence_dtw(q, r):
     return out / n
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def project_all(P, S, TH, off, xy):
     """(K, 2) points -> s and d (R, K) on each of R paths packed end to end (``off`` (R + 1,)
     delimits path r's vertices): one call instead of R, for the route posterior."""
@@ -222,7 +228,7 @@ def project_all(P, S, TH, off, xy):
     return s, d
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def windowed_dtw_all(P, S, TH, off, q, cand, margin):
     """DTW of the query q (n, 2) against each candidate path's vertices within ``margin`` of
     the query's arc-length span; inf elsewhere (as :func:`~particlepred.geometry.

@@ -4,7 +4,9 @@ A :class:`RouteSet` is what inference needs from the map and the training record
 :class:`~particlepred.geometry.refpath.ReferencePath` per route (entry -> exit), how often each
 route was driven in training (the prior of the route posterior) and the fitted DTW temperature.
 It is saved as a single ``.npz`` file (no pickle) so that inference never needs the map or the
-recordings.
+recordings, with a JSON descriptor beside it (``<name>.json``: scenario, routes, tau, provenance
+and the SHA-256 of the ``.npz``, checked before the ``.npz`` is read:
+:mod:`particlepred._integrity`).
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ from functools import cached_property
 
 import numpy as np
 
-from particlepred._atomic import atomic_path
+from particlepred._atomic import atomic_path, writes_through
+from particlepred._integrity import checked_digest, sha256_file, verify_sha256
 from particlepred.errors import DataError
 from particlepred.geometry.refpath import ReferencePath
 
 FORMAT = "particlepred-routeset-1"
+DIGEST_KEY = "npz_sha256"  # the descriptor's record of the .npz's SHA-256
 
 CONSISTENT_D_M = 3.0
 """A vehicle is consistent with a route when all its points lie within this lateral distance."""
@@ -139,7 +143,18 @@ class RouteSet:
         return (ok | ~valid).all(axis=-1).T & valid.any(axis=-1).T
 
     def save(self, path):
-        """Write the set to ``path`` (.npz) atomically: a temp file, then a rename."""
+        """Write the set to ``path`` (.npz) atomically (a temp file, then a rename), and its
+        descriptor beside it (:func:`descriptor_path`) with the ``.npz``'s SHA-256.
+
+        Returns
+        -------
+        dict
+            The descriptor: ``scenario``, ``n_routes``, ``tau``, ``npz_sha256``, ``meta`` (what
+            ``particlepred refpaths --json`` reports). Where ``path`` is written through rather
+            than replaced (``/dev/null``, a pipe, ``/dev/stdout``) no descriptor is written:
+            there is no file to check later.
+        """
+        path = os.fspath(path)
         arrays = {}
         for i, p in enumerate(self.paths):
             arrays[f"xy_{i}"] = p.xy
@@ -158,6 +173,16 @@ class RouteSet:
         arrays["header"] = np.array(json.dumps(header))
         with atomic_path(path, suffix=".npz") as tmp:
             np.savez_compressed(tmp, **arrays)
+            digest = sha256_file(tmp)  # of the bytes that land, before the rename
+        report = {"scenario": self.scenario, "n_routes": len(self), "tau": float(self.tau), DIGEST_KEY: digest,
+                  "meta": self.meta}
+        side = descriptor_path(path)
+        if side is not None and not writes_through(path):  # not /dev/null.json, /dev/stdout.json
+            with atomic_path(side) as tmp:
+                with open(tmp, "w") as fh:
+                    json.dump(report, fh, indent=2)
+                    fh.write("\n")
+        return report
 
     @classmethod
     def load(cls, path):
@@ -165,6 +190,9 @@ class RouteSet:
         path = os.fspath(path)
         if not os.path.exists(path):
             raise DataError(f"{path}: route set file not found")
+        digest, side = _recorded_digest(path)
+        if digest is not None:  # before numpy parses a byte of it; no descriptor: an older or hand-made set
+            verify_sha256(path, digest, side)
         try:
             with np.load(path, allow_pickle=False) as z:
                 header = json.loads(str(z["header"]))
@@ -187,3 +215,26 @@ class RouteSet:
             raise DataError(f"{path}: corrupt route set ({type(exc).__name__}: {exc})") from None
         return cls(header["scenario"], tuple(paths), np.asarray(header["prior"]), header["tau"], header["meta"],
                    int(header.get("extrapolate_steps", 0)))
+
+
+def descriptor_path(path):
+    """The descriptor beside the route set ``path``: ``routes.npz`` -> ``routes.json`` (None for
+    a set itself named ``.json``, which has no room for one)."""
+    side = os.path.splitext(os.fspath(path))[0] + ".json"
+    return None if side == os.fspath(path) else side
+
+
+def _recorded_digest(path):
+    """(SHA-256 the descriptor records for ``path``, descriptor path), or (None, None) where there
+    is no descriptor or it records none (a set saved before descriptors carried one)."""
+    side = descriptor_path(path)
+    if side is None or not os.path.isfile(side):
+        return None, None
+    try:
+        with open(side) as fh:
+            obj = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{side}: corrupt route set descriptor ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict) or DIGEST_KEY not in obj:
+        return None, None
+    return checked_digest(obj[DIGEST_KEY], DIGEST_KEY, side), side

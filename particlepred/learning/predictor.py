@@ -1,7 +1,9 @@
 """A trained CVAE with everything it needs at inference: normalisation, prior KF, route set.
 
 A model folder holds ``weights.pt`` (tensors only, loaded with ``weights_only=True``),
-``config.json`` (architecture, horizon, KF noise, scenario, training record), a model card and,
+``config.json`` (architecture, horizon, KF noise, scenario, training record, and the SHA-256
+of ``weights.pt``, checked before the weights are read: :mod:`particlepred._integrity`), a
+model card and,
 once ``particlepred calibrate`` has run, ``calibration.json`` (the samples' spread, fitted on
 validation: :mod:`~particlepred.learning.calibration`).
 """
@@ -16,6 +18,7 @@ import numpy as np
 import torch
 
 from particlepred._atomic import atomic_path
+from particlepred._integrity import checked_digest, sha256_file, verify_sha256
 from particlepred.errors import DataError
 from particlepred.kinematics import KFConfig
 from particlepred.learning.calibration import Calibration
@@ -23,6 +26,7 @@ from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.features import ROLES, NoisePrior, build_batch
 
 FORMAT = "particlepred-cvae-1"
+DIGEST_KEY = "weights_sha256"  # config.json: the SHA-256 of weights.pt
 
 # field -> (type, low, high): checked before anything is allocated (a "hidden" of 100000 would
 # ask for tens of GB), so a bad config is one line, not a crash in the first step
@@ -156,7 +160,9 @@ class CVAEPredictor:
         state.update(x_mean=torch.tensor(self.x_mean), x_std=torch.tensor(self.x_std), y_std=torch.tensor(self.y_std))
         with atomic_path(os.path.join(folder, "weights.pt")) as tmp:
             torch.save(state, tmp)
-        cfg = {"format": FORMAT, "cvae": self.model.config.as_dict(), "kf": [asdict(k) for k in self.kf], **self.meta}
+            digest = sha256_file(tmp)  # of the bytes that land, before the rename
+        cfg = {"format": FORMAT, DIGEST_KEY: digest, "cvae": self.model.config.as_dict(),
+               "kf": [asdict(k) for k in self.kf], **self.meta}
         with atomic_path(os.path.join(folder, "config.json")) as tmp:
             with open(tmp, "w") as fh:
                 json.dump(cfg, fh, indent=2)
@@ -179,10 +185,13 @@ class CVAEPredictor:
             if not (isinstance(cfg["kf"], list) and len(cfg["kf"]) == 2):
                 raise DataError(f"{cpath}: kf must list two filters (pred, ego)")
             kf = tuple(KFConfig(**_checked_fields(k, KF_SCHEMA, f"{cpath}: kf")) for k in cfg["kf"])
+            digest = checked_digest(cfg[DIGEST_KEY], DIGEST_KEY, cpath) if DIGEST_KEY in cfg else None
         except DataError:
             raise
         except Exception as exc:
             raise DataError(f"{cpath}: corrupt model config ({type(exc).__name__}: {exc})") from None
+        if digest is not None:  # before torch parses a byte of it; a config without one predates the key
+            verify_sha256(wpath, digest, cpath)
         try:
             state = torch.load(wpath, map_location="cpu", weights_only=True)
         except Exception as exc:
@@ -206,5 +215,5 @@ class CVAEPredictor:
         if x_mean.shape != (config.n_x,) or y_std.shape[-3:] != (2, config.n_future, 2) or \
                 y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
-        meta = {k: v for k, v in cfg.items() if k not in ("format", "cvae", "kf")}
+        meta = {k: v for k, v in cfg.items() if k not in ("format", DIGEST_KEY, "cvae", "kf")}
         return cls(model, x_mean, x_std, y_std, kf, meta, Calibration.load(folder, config.n_future))

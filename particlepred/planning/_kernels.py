@@ -24,11 +24,16 @@ import math
 import numpy as np
 from numba import njit
 
+from particlepred._numba_cache import cache_for
+
+# before the first @njit: on a read-only install numba would otherwise refuse cache=True
+CACHE = cache_for(__file__)
+
 
 EPS = 0.05  # m, the smoothing of the penetration depth
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def _pair_terms(gap, gap_scale):
     """(φ, ∂φ/∂γ, ∂²φ/∂γ²) of the interaction and of the collision feature for one gap γ."""
     f = math.exp(-gap / gap_scale)
@@ -44,7 +49,7 @@ def _pair_terms(gap, gap_scale):
     return f, -f / gap_scale, f / (gap_scale * gap_scale), b * b, -2.0 * b * sg, 2.0 * sg * sg + 2.0 * b * sg * (1.0 - sg) / EPS
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
     """Per step, for the interaction (index 0) and the collision feature (index 1): the values
     (F, 2), gradients in (s_t, d_t) (F, 2, 2) and Hessians (F, 2, 2, 2) for one future.
@@ -98,7 +103,7 @@ def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
     return phi, g, h
 
 
-@njit(cache=True)
+@njit(cache=CACHE)
 def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff=-1.0):
     """Σ_t of the interaction and the collision feature for N futures given as absolute arc
     lengths and offsets (N, F) -> (N, 2).
