@@ -9,6 +9,21 @@ Subpackages, one per role:
 
 Heavy dependencies (numba, torch, lanelet2) are imported by the modules that need them, never
 here, so ``import particlepred`` stays cheap.
+
+Layers, lowest first (:data:`LAYERS`): a module imports only from its own layer or those below,
+at module level or inside a function (``tests/test_layering.py``), and only ``particlepred.cli``
+imports the CLI.
+
+0. ``errors``, ``limits``, ``stats``, ``_atomic``, ``_integrity``, ``_interrupt``, ``_numba_cache``
+1. ``io``: recordings and maps
+2. ``geometry``: paths, frames, footprints
+3. ``kinematics``: the KF baselines
+4. ``scenes``: pairs and windows
+5. ``resources``: the shipped data and models (above ``scenes``: ``embedded_scenes()`` builds a set)
+6. ``adapters``: the :class:`Observation` a stream carries, and the trackers' conversions
+7. ``learning``, ``planning``: the CVAE; the IRL cost and the MPC
+8. ``smc``: the filter
+9. ``evaluation``; 10. ``experiments``; 11. ``viz``; 12. ``cli``
 """
 
 __version__ = "0.1.0"
@@ -20,6 +35,10 @@ from particlepred.errors import DataError, MapError, ParticlepredError
 _LAZY = {
     "PredictionFilter": "particlepred.smc.filter",
     "StepResult": "particlepred.smc.filter",
+    "Prediction": "particlepred.smc.filter",  # the public name of StepResult (the same class)
+    "UpdateStatus": "particlepred.smc.status",
+    "UpdateReason": "particlepred.smc.status",
+    "Flag": "particlepred.smc.status",
     "RegimePosterior": "particlepred.smc.regime",
     "FixedRatio": "particlepred.smc.ratio",
     "Recorder": "particlepred.smc.recorder",
@@ -30,6 +49,23 @@ _LAZY = {
 }
 
 __all__ = ["DataError", "MapError", "ParticlepredError", "__version__", *_LAZY]
+
+#: The package's layers, lowest first (see the docstring above); tests/test_layering.py holds them.
+LAYERS = (
+    ("errors", "limits", "stats", "_atomic", "_integrity", "_interrupt", "_numba_cache"),
+    ("io",),
+    ("geometry",),
+    ("kinematics",),
+    ("scenes",),
+    ("resources",),
+    ("adapters",),
+    ("learning", "planning"),
+    ("smc",),
+    ("evaluation",),
+    ("experiments",),
+    ("viz",),
+    ("cli",),
+)
 
 
 def __getattr__(name):

@@ -174,12 +174,85 @@ def plot_rho_history(steps, rho_grid=None, posteriors=None, title=""):
         for s in steps:
             if s.get("follows") == "rational":
                 ax.axvspan(s["t"] - 0.1, s["t"] + 0.1, color="tab:green", alpha=0.08, lw=0)
+    return _rho_axes(fig, ax, title or "posterior of ρ, r = ρ / (1 − ρ)")
+
+
+def _rho_axes(fig, ax, title):
+    """The axes, legend and title every ρ figure shares."""
     ax.set_ylim(0, 1)
     ax.set_xlabel("time in the stream [s]")
     ax.set_ylabel("ρ = P(rational)")
     ax.legend(fontsize=8, loc="upper right")
-    ax.set_title(title or "posterior of ρ, r = ρ / (1 − ρ)")
+    ax.set_title(title)
     return fig
+
+
+def plot_rho(recorder, title=""):
+    """The ρ posterior along a stream, from a :class:`~particlepred.smc.recorder.Recorder`.
+
+    The propensity's posterior mean and 90 % credible interval over time (``rho_mean``,
+    ``rho_ci90``), the current mode's probability (``p_rational_now``), and the grid posterior
+    p(ρ) as a grey image behind them (``rho_posterior``); each drawn where the recorder holds it
+    (``rho_mean`` is required).
+
+    Parameters
+    ----------
+    recorder : Recorder
+        At least two steps recorded.
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+
+    Raises
+    ------
+    ValueError
+        The recorder does not record ``rho_mean``, or holds fewer than two steps.
+
+    Examples
+    --------
+    >>> from particlepred.smc.recorder import Recorder
+    >>> rec = Recorder(["rho_mean", "rho_ci90", "p_rational_now", "rho_posterior"])
+    >>> grid = (np.arange(101) + 0.5) / 101
+    >>> class Step:
+    ...     def __init__(self, m):
+    ...         self.rho_mean, self.rho_ci90, self.p_rational_now = m, (m - 0.1, m + 0.1), m
+    ...         p = np.exp(-0.5 * ((grid - m) / 0.05) ** 2)
+    ...         self.rho_posterior = p / p.sum()
+    >>> for k, m in enumerate(np.linspace(0.5, 0.8, 10)):
+    ...     rec.record(0.2 * k, Step(m))
+    >>> fig = plot_rho(rec)
+    >>> [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    ['90 % credible interval', 'propensity ρ, posterior mean', 'current mode, P(rational now)']
+    >>> len(fig.axes[0].images)  # the grid posterior
+    1
+    >>> _plt().close(fig)
+    """
+    vals = recorder.values
+    if "rho_mean" not in vals:
+        raise ValueError("the recorder does not record rho_mean: Recorder([..., 'rho_mean', ...])")
+    t = np.asarray(recorder.t, dtype=np.float64)
+    if len(t) < 2:
+        raise ValueError(f"the recorder holds {len(t)} step(s); plot_rho needs at least 2")
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if "rho_posterior" in vals and all(p is not None for p in vals["rho_posterior"]):
+        P = np.array([np.asarray(p, dtype=np.float64) for p in vals["rho_posterior"]])
+        if P.ndim == 2 and P.shape[1] > 1:  # a fixed r's one-point 'grid' says nothing an image would show
+            # the grid's cells tile [0, 1] (cell centres (k + 1/2) / G); each column is one step
+            half = 0.5 * np.median(np.diff(t)) if len(t) > 1 else 0.1
+            ax.imshow(P.T, origin="lower", aspect="auto", cmap="Greys", extent=[t[0] - half, t[-1] + half, 0, 1],
+                      alpha=0.6, interpolation="nearest")
+    if "rho_ci90" in vals:
+        ci = np.array(vals["rho_ci90"], dtype=np.float64)
+        ax.fill_between(t, ci[:, 0], ci[:, 1], color="tab:blue", alpha=0.2, label="90 % credible interval")
+    ax.plot(t, np.array(vals["rho_mean"], dtype=np.float64), "-o", color="tab:blue", ms=3,
+            label="propensity ρ, posterior mean")
+    if "p_rational_now" in vals:
+        ax.plot(t, np.array(vals["p_rational_now"], dtype=np.float64), "-", color="tab:orange", lw=1.5,
+                label="current mode, P(rational now)")
+    return _rho_axes(fig, ax, title or "posterior of ρ along the stream")
 
 
 def plot_ratio_sweep(result, title=""):

@@ -36,6 +36,7 @@ from particlepred.geometry.heading import path_heading
 from particlepred.smc.model import PairModel
 from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
+from particlepred.smc.status import Flag, UpdateReason, UpdateStatus
 from particlepred.smc.stream import DT, TIME_TOL_S
 
 
@@ -65,6 +66,11 @@ class StepResult:
     rational_share: float = 0.0  # share of rational draws in the resampled set
     rho_posterior: np.ndarray = None  # p(rho) on the regime posterior's grid (G,), a copy
     t: float = float("nan")  # the time the prediction is for (its last history point), from update/predict
+
+
+#: The public name of what a step, ``update(z)`` and ``predict()`` return: the same class as
+#: :class:`StepResult` (an alias, so ``isinstance(res, Prediction)`` holds for every result).
+Prediction = StepResult
 
 
 def _track_key(tid):
@@ -155,7 +161,10 @@ class PredictionFilter:
         self.last = None  # the last StepResult
         self.pair, self.buffer = None, None  # set by track(); update(z) feeds the buffer
         self._stepped = None  # the grid time of the stream's last model step (update)
-        self.flags = deque(maxlen=1000)  # what was dropped or replaced (observations, plans), with why
+        self.flags = deque(maxlen=1000)  # Flag: what was dropped or replaced (observations, plans), with why
+        self.status = None  # UpdateStatus: what the last update(z) did, and why
+        self._raised = None  # the running update(z)'s flags
+        self._restarting = False  # a gap restarted the stream; its first step since is a restart
 
     @classmethod
     def from_pretrained(cls, scenario="DR_USA_Roundabout_FT", horizon=1.0, n_particles=1000, seed=0, model=None,
@@ -218,6 +227,68 @@ class PredictionFilter:
         gen.set_state(state.pop("torch_generator"))
         self.__dict__.update(state, torch_generator=gen)
 
+    def state_dict(self):
+        """The stream's state as plain values: a flat dict of numpy arrays and JSON values.
+
+        Everything that carries over from one step to the next: the pair, the observation
+        buffer's contents, the regime posterior's grid, the numpy and torch generators' states,
+        the warm start, the last prediction's predictive densities and the last result
+        (:mod:`~particlepred.smc.state`). Save it with ``numpy.savez`` or, arrays as lists, as
+        JSON; :meth:`load_state_dict` on a filter built with the same models and settings then
+        continues the stream bit-identically, no pickle needed. The models, the flags, the
+        status and the timings are not in it.
+
+        Returns
+        -------
+        dict
+            ``str`` keys; values are numpy arrays, ``int``, ``float`` or ``str`` (JSON text for
+            structured parts).
+
+        Raises
+        ------
+        DataError
+            A track id that is neither an int nor a str, or a ``ratio`` of another kind than
+            the library's.
+
+        Examples
+        --------
+        >>> f = PredictionFilter.from_pretrained(n_particles=50).track(60, 63)
+        >>> sd = f.state_dict()
+        >>> sd["format"], sd["pair"], sd["torch_rng"].dtype
+        ('particlepred-filter-state-1', '[60, 63]', dtype('uint8'))
+        """
+        from particlepred.smc.state import state_dict
+
+        return state_dict(self)
+
+    def load_state_dict(self, state):
+        """Restore a :meth:`state_dict` (its arrays may come back as lists, from JSON, or as
+        0-d arrays, from ``numpy.load``).
+
+        The dict is checked whole before anything changes: a missing, unknown or malformed key,
+        or a state of another horizon, particle count, route set or ρ posterior's settings,
+        raises a one-line :class:`~particlepred.errors.DataError` and leaves the filter as it
+        was. Returns the filter.
+
+        Examples
+        --------
+        >>> from particlepred.errors import DataError
+        >>> f = PredictionFilter.from_pretrained(n_particles=50).track(60, 63)
+        >>> sd = f.state_dict()
+        >>> g = PredictionFilter.from_pretrained(n_particles=50).load_state_dict(sd)
+        >>> g.pair
+        (60, 63)
+        >>> try:
+        ...     g.load_state_dict({k: v for k, v in sd.items() if k != "ratio.p"})
+        ... except DataError as exc:
+        ...     print(exc)
+        state_dict: missing key 'ratio.p'
+        """
+        from particlepred.smc.state import apply_state, read_state
+
+        apply_state(self, read_state(self, state))
+        return self
+
     def reseed(self, seed):
         """Restart the filter's numpy and torch generators from ``seed`` (common random numbers)."""
         self.rng = np.random.default_rng(seed)
@@ -237,6 +308,7 @@ class PredictionFilter:
         """Forget the stream: the previous optimum and samples, the warm start, the last
         result, and the ρ posterior (back to its prior). :meth:`track` calls it."""
         self._previous, self._last_u, self._stepped, self.last = None, None, None, None
+        self.status, self._restarting = None, False
         self.ratio.reset()
 
     def update(self, z, ego_plan=None):
@@ -266,49 +338,107 @@ class PredictionFilter:
             The last model step this call ran, or None: while a history is incomplete, before
             the next grid time, or when ``z`` brought nothing new of the pair (flagged). Odd
             observations (NaN, time going backwards) are dropped and listed in ``self.flags``;
-            the stream carries on.
+            the stream carries on. Why, typed: ``self.status``, an
+            :class:`~particlepred.smc.status.UpdateStatus` whose ``reason`` is an
+            :class:`~particlepred.smc.status.UpdateReason` (``ASSIMILATED``, ``NOT_READY``,
+            ``WAITING_FOR_PAIR``...), and each entry of ``self.flags`` is a
+            :class:`~particlepred.smc.status.Flag` (its message, with a reason, time and track id).
+
+        Examples
+        --------
+        >>> from particlepred.adapters import Observation
+        >>> f = PredictionFilter.from_pretrained(n_particles=50).track(60, 63)
+        >>> f.update(Observation(t=0.0, track_id=60, x=1000.0, y=1000.0, vx=5.0, vy=0.0, heading=0.0,
+        ...                      length=4.5, width=1.8)) is None
+        True
+        >>> f.status.reason
+        <UpdateReason.NOT_READY: 'not ready'>
+        >>> f.status.message
+        'pred 63 not observed (or forgotten)'
         """
         if getattr(self, "pair", None) is None:
             raise ValueError("call track(ego_id, pred_id) before update(z)")
+        self._raised = []  # this call's flags, for its status (a plan's flag is raised inside step())
+        try:
+            return self._update(z, ego_plan)
+        finally:
+            self._raised = None
+
+    def _flag(self, message, reason, t=float("nan"), track_id=None):
+        """Append a :class:`~particlepred.smc.status.Flag` to ``self.flags`` (and to the running
+        update's own list)."""
+        fl = Flag(message, reason, t, track_id)
+        self.flags.append(fl)
+        if getattr(self, "_raised", None) is not None:
+            self._raised.append(fl)
+
+    def _update(self, z, ego_plan):
+        flag = self._flag
+
+        def done(reason, t, message, result=None, n_steps=0):
+            self.status = UpdateStatus(reason, float(t), message, result, n_steps, tuple(self._raised))
+            return result
+
         for ob in [z] if hasattr(z, "track_id") else list(z):
             problem = self.buffer.add(ob)
             if problem is not None:
-                self.flags.append(problem)
+                flag(problem, UpdateReason.OBSERVATION_REJECTED, getattr(ob, "t", float("nan")),
+                     getattr(ob, "track_id", None))
         t_e, t_p = (self.buffer.last_time(i) for i in self.pair)
         if t_e is None or t_p is None:
-            return None
+            unseen = " and ".join(f"{role} {tid!r}" for role, tid, tt in zip(("ego", "pred"), self.pair, (t_e, t_p))
+                                  if tt is None)
+            return done(UpdateReason.NOT_READY, float("nan"), f"{unseen} not observed (or forgotten)")
         t = min(t_e, t_p)  # the newest time both vehicles are observed at (or after)
         if self._stepped is not None and t <= self._stepped + 1e-9:
             if max(t_e, t_p) > self._stepped + 1e-9:
-                self.flags.append(f"pair {self.pair}: ego observed at t={t_e}, pred at t={t_p}; waiting for both")
-            else:
-                self.flags.append(f"no new observation of the pair {self.pair} after t={self._stepped}")
-            return None
-        out = None
+                msg = f"pair {self.pair}: ego observed at t={t_e}, pred at t={t_p}; waiting for both"
+                flag(msg, UpdateReason.WAITING_FOR_PAIR, t, self.pair[0] if t_e < t_p else self.pair[1])
+                return done(UpdateReason.WAITING_FOR_PAIR, t, msg)
+            msg = f"no new observation of the pair {self.pair} after t={self._stepped}"
+            flag(msg, UpdateReason.NO_NEW_OBSERVATION, self._stepped)
+            return done(UpdateReason.NO_NEW_OBSERVATION, self._stepped, msg)
+        out, n_steps = None, 0
         # model steps on the grid anchored at the last one, every DT, as far as the pair is
         # observed: a slow feed may owe two, a fast one none until the next grid time
         while self._stepped is not None and t >= self._stepped + DT - TIME_TOL_S:
             T = self._stepped + DT
             window = self.buffer.window(*self.pair, t=T)
             if window is None:  # a gap the buffer does not bridge: start again at t (below)
-                self.flags.append(f"pair {self.pair}: no history at t={T:.2f} (a gap); restarting at t={t}, rho not updated")
-                self._stepped, self._previous = None, None
+                flag(f"pair {self.pair}: no history at t={T:.2f} (a gap); restarting at t={t}, rho not updated",
+                     UpdateReason.RESTARTED_AFTER_GAP, T)
+                self._stepped, self._previous, self._restarting = None, None, True
                 break
             out = self._assimilate_and_step(window, T, ego_plan)
+            n_steps += 1
         if self._stepped is None:  # the first step of a stream, or after a gap
             window = self.buffer.window(*self.pair, t=t)
             if window is None:  # a history does not cover the last second yet
-                return out
+                if out is not None:  # steps ran before the gap
+                    return done(UpdateReason.ASSIMILATED, out.t, f"{n_steps} model step(s), then a gap", out, n_steps)
+                gap = getattr(self, "_restarting", False)
+                return done(UpdateReason.NOT_READY, t, f"pair {self.pair}: a history does not cover the 1 s before "
+                                                       f"t={t}" + (" (after a gap)" if gap else ""))
             self._previous = None
             out = self._assimilate_and_step(window, t, ego_plan)
-        return out
+            n_steps += 1
+            gap, self._restarting = getattr(self, "_restarting", False), False
+            how = UpdateReason.RESTARTED_AFTER_GAP if gap else UpdateReason.STARTED
+            return done(how, t, f"the stream {'restarted after a gap' if gap else 'started'} at t={t}", out, n_steps)
+        if out is None:
+            return done(UpdateReason.BEFORE_NEXT_GRID_TIME, t,
+                        f"observed to t={t}; the next model step is at t={self._stepped + DT:g}")
+        msg = (f"model step at t={out.t:g}" + (f" ({n_steps} steps)" if n_steps > 1 else "")
+               + ("" if out.ratio_updated else ", rho not updated"))
+        return done(UpdateReason.ASSIMILATED, out.t, msg, out, n_steps)
 
     def _assimilate_and_step(self, window, T, ego_plan):
         """One model step at grid time ``T``: the pred's position there scores the last
         prediction (with its nearest observation's covariance), then the set for after ``T``."""
         cov = self.buffer.covariance_at(self.pair[1], T)  # the position itself is the window's last point
         if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
-            self.flags.append(f"pred {self.pair[1]} at t={T}: covariance is not a finite 2x2 matrix, ignored")
+            self._flag(f"pred {self.pair[1]} at t={T}: covariance is not a finite 2x2 matrix, ignored",
+                 UpdateReason.COVARIANCE_IGNORED, T, self.pair[1])
             cov = None
         res = self.step(window, 0, ego_plan, obs_cov=cov)
         res.t = T
@@ -389,7 +519,7 @@ class PredictionFilter:
         if odd:  # refused before any state changes: the filter's state stays the last step's
             raise ValueError(f"window {w}: non-finite {', '.join(odd)} in the history; nothing was stepped")
         if bad_plan:
-            self.flags.append("ego_plan has NaN or inf: the ego's predicted marginal stands in")
+            self._flag("ego_plan has NaN or inf: the ego's predicted marginal stands in", UpdateReason.PLAN_REPLACED)
         return one, plan
 
     def _propose(self, one, plan, updated, log_l, lap, keep=True):

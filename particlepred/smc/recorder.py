@@ -1,6 +1,10 @@
 """Collect chosen quantities of each filter step; export to numpy or pandas.
 
-The recorder keeps plain values (floats, small arrays) per step, never a copy of the filter.
+The recorder keeps plain values (floats, small arrays) per step, never a copy of the filter:
+``rho_posterior``, the grid posterior p(ρ) (G,), is the step result's own copy of the regime
+posterior's marginal, so a recorder of a long stream holds G floats per step.
+:func:`particlepred.viz.plot_rho` draws ``rho_mean``, ``rho_ci90``, ``p_rational_now`` and
+``rho_posterior`` over time.
 
 Examples
 --------
@@ -32,7 +36,8 @@ class Recorder:
         self.values = {q: [] for q in self.quantities}
 
     def record(self, t, result):
-        self.t.append(float(t))
+        """Append ``result``'s quantities (copies of its arrays) at time ``t`` (None: ``result.t``)."""
+        self.t.append(float(result.t if t is None else t))
         for q in self.quantities:
             v = result.pred_xy.mean(0) if q == "mean_prediction" else getattr(result, q)
             self.values[q].append(np.array(v, copy=True) if isinstance(v, (np.ndarray, tuple, list)) else v)
