@@ -1,6 +1,6 @@
 """Latency of one filter step at N = 1000, stage by stage, and the CVAE decoder's own forward pass.
 
-Run: ``python benchmarks/bench_filter.py [--horizon 3] [--model FOLDER]``. Streams the first pairs of the
+Run: ``python benchmarks/bench_filter.py [--horizon 3] [--model FOLDER] [--json OUT]``. Streams the first pairs of the
 embedded recording vehicle_tracks_033 with the ego's recorded future as the plan; medians over
 the steps (1 s: ``cvae-ft-1s`` with ``irl-ft``; 3 s: ``cvae-ft-3s`` with ``irl-ft-3s``). torch
 runs on one thread: on this 2-core machine a second thread makes the CVAE pass 50x slower when
@@ -32,6 +32,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0])
     ap.add_argument("--model", help="CVAE folder (default: the shipped cvae-ft-1s or -3s)")
+    ap.add_argument("--json", help="also write the medians here")
     args = ap.parse_args()
     three = args.horizon == 3.0
     torch.set_num_threads(1)
@@ -64,6 +65,16 @@ def main():
     for k, v in stages.items():
         print(f"  {k:<30} {1e3 * np.median(v):7.2f} ms")
     print(f"CVAE decoder forward, N = {N}: {1e3 * np.median(dec):.2f} ms; step / decoder = {p50 / np.median(dec):.1f}")
+    if args.json:
+        import json
+
+        from particlepred._atomic import atomic_path
+
+        res = {"n": N, "horizon_s": F * 0.2, "step_p50_ms": 1e3 * p50, "step_p90_ms": 1e3 * float(np.percentile(totals, 90)),
+               "cvae_pass_p50_ms": 1e3 * float(np.median(dec)), "step_over_cvae_pass": float(p50 / np.median(dec)),
+               "n_steps": len(totals), "stages_ms": {k: 1e3 * float(np.median(v)) for k, v in stages.items()}}
+        with atomic_path(args.json) as tmp, open(tmp, "w") as fh:
+            json.dump(res, fh, indent=2)
 
 
 if __name__ == "__main__":

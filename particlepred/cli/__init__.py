@@ -169,7 +169,26 @@ def build_parser():
     p.add_argument("--irl", help="IRL cost file (default: models/irl-ft/cost.json)")
     p.add_argument("--json", help="also write the filter's per-step history here")
     p.set_defaults(func=cmd_demo)
+    for p in sub.choices.values():
+        p.add_argument("--threads", type=_int_at_least(1, 1024), default=None,
+                       help="torch's intra-op threads (default: $OMP_NUM_THREADS, else 1: small CVAE passes "
+                            "run fastest on one, and a second thread only contends with other processes)")
     return parser
+
+
+def set_threads(n=None):
+    """Give torch ``n`` threads (default: ``$OMP_NUM_THREADS``, else 1), before or after torch is
+    imported. The filter's CVAE passes are small: on a 2-core machine with one other busy process
+    one pass takes 1.6-1.8 ms on one thread and 90-134 ms on two. One thread is also what makes
+    a run's numbers the same whatever the machine's core count."""
+    if n is None:
+        n = int(os.environ.get("OMP_NUM_THREADS", "1") or 1)
+        if not 1 <= n <= 1024:
+            raise ValueError(n)
+    os.environ["OMP_NUM_THREADS"] = str(n)  # read by torch (and numpy's BLAS) when they load
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(n)
+    return n
 
 
 def main(argv=None):
@@ -179,6 +198,12 @@ def main(argv=None):
     except SystemExit as exc:  # a bad argument (argparse printed its line) or --help: a return code, not an exit
         return exc.code if isinstance(exc.code, int) else 2
     args.argv = argv
+    try:
+        set_threads(args.threads)
+    except ValueError:
+        print(f"particlepred {args.command}: error: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')!r} is not "
+              "a positive integer; pass --threads", file=sys.stderr)
+        return 2
     from particlepred._interrupt import handling
 
     try:
