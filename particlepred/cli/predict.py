@@ -22,6 +22,8 @@ def add_parser(sub, data_args, int_at_least, max_particles, max_seed):
     p.add_argument("--n-particles", type=int_at_least(10, max_particles), default=1000)
     p.add_argument("--pair-stride", type=int_at_least(1), default=1)
     p.add_argument("--seed", type=int_at_least(0, max_seed), default=0)
+    p.add_argument("--modes", choices=["coverage", "kmeans"], default="coverage",
+                   help="how the six modalities are taken from a set (default: greedy coverage of the miss box)")
     p.set_defaults(func=cmd_predict)
 
 
@@ -68,7 +70,8 @@ def cmd_predict(args):
         raise ParticlepredError("no cases: the selected recordings have no interacting pairs")
     recordings = {recording_name(f): read_tracks(f) for f in files}
     rows, result = predict_cases(pred, cost, scenes, rs, recordings, conditional=args.conditional,
-                                 n_particles=args.n_particles, seed=args.seed, pair_stride=args.pair_stride)
+                                 n_particles=args.n_particles, seed=args.seed, pair_stride=args.pair_stride,
+                                 selection=args.modes)
     result.update(scenario=args.scenario, files=[recording_name(f) for f in files], model=args.model, irl=args.irl,
                   n_particles=args.n_particles, seed=args.seed, command="particlepred " + " ".join(args.argv))
     write_csv(rows, args.out)

@@ -117,6 +117,64 @@ def select_modes(trajs, weights, rng, k=MODES, n_iter=30):
     return c.reshape((k,) + np.shape(trajs)[1:]), mass
 
 
+def cover_modes(trajs, weights, k=MODES, dt=0.1):
+    """k modalities that maximise the predicted chance of a hit: greedy weighted coverage of the
+    set's endpoints by the challenge's miss box (:func:`miss`).
+
+    Each distinct trajectory is a candidate; it covers the trajectories whose endpoint lies in
+    its box, the box set by the candidate's own final heading and speed (its last step), since
+    the recorded ones are unknown when predicting. The candidate covering the most weight not yet
+    covered is taken, k times (a submodular maximisation: greedy is within 1 − 1/e of the best
+    set), and each modality is the weighted mean of the trajectories its candidate covers, which
+    keeps its endpoint in the box. The order is the greedy order: modality 1 covers the most
+    weight alone. A Bayes decision for MR; minFDE benefits as a side effect.
+
+    Parameters
+    ----------
+    trajs : ndarray (N, T, 2), T >= 2
+    weights : ndarray (N,)
+    dt : float
+        The frames' spacing, s (the speed of the last step).
+
+    Returns
+    -------
+    modes : ndarray (k, T, 2)
+    probs : ndarray (k,)
+        The weight each modality newly covers, in greedy order (the rest is uncovered).
+
+    Examples
+    --------
+    >>> t = np.linspace(0.1, 1.0, 10)
+    >>> a = np.stack([8 * t, 0 * t], -1)[None].repeat(30, 0)  # 30 going east at 8 m/s
+    >>> b = np.stack([0 * t, 8 * t], -1)[None].repeat(10, 0)  # 10 going north
+    >>> modes, p = cover_modes(np.concatenate([a, b]), np.ones(40), k=2)
+    >>> modes[:, -1].round(1).tolist(), p.round(2).tolist()
+    ([[8.0, 0.0], [0.0, 8.0]], [0.75, 0.25])
+    """
+    x = np.asarray(trajs, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    uniq, inv = np.unique(x.reshape(len(x), -1), axis=0, return_inverse=True)
+    wu = np.bincount(inv.ravel(), weights=w, minlength=len(uniq))
+    wu = wu / wu.sum()
+    u = uniq.reshape((len(uniq),) + x.shape[1:])
+    end, step = u[:, -1], u[:, -1] - u[:, -2]
+    head = np.arctan2(step[:, 1], step[:, 0])
+    thr = lon_threshold(np.hypot(*step.T) / dt)
+    e = end[None, :, :] - end[:, None, :]  # (candidate, covered, 2)
+    c, s = np.cos(head)[:, None], np.sin(head)[:, None]
+    hit = (np.abs(e[..., 0] * c + e[..., 1] * s) <= thr[:, None]) & (np.abs(-e[..., 0] * s + e[..., 1] * c) <= LAT_M)
+    left = wu.copy()
+    modes, probs = [], []
+    for _ in range(k):
+        gain = hit.astype(np.float64) @ left
+        i = int(np.argmax(gain))
+        m = hit[i]
+        modes.append((wu[m, None, None] * u[m]).sum(0) / wu[m].sum())
+        probs.append(float(gain[i]))
+        left = np.where(m, 0.0, left)
+    return np.array(modes), np.array(probs)
+
+
 def lon_threshold(v):
     """The challenge's longitudinal miss threshold (m) at speed ``v`` (m/s)."""
     frac = np.clip((np.asarray(v, dtype=np.float64) - LON_V[0]) / (LON_V[1] - LON_V[0]), 0.0, 1.0)

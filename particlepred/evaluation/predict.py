@@ -16,11 +16,18 @@ import numpy as np
 import torch
 
 from particlepred.evaluation.filter_eval import pair_seed
-from particlepred.evaluation.interpret import case_frames, case_metrics, select_modes, summarise, to_10hz
+from particlepred.evaluation.interpret import case_frames, case_metrics, cover_modes, select_modes, summarise, to_10hz
 from particlepred.learning.features import kf_prior
 from particlepred.smc.filter import PredictionFilter
 
 METHODS = ("particlepred", "cvae", "kf_ca", "cv")
+SELECTIONS = ("coverage", "kmeans")
+
+
+def _modes(selection, trajs, rng):
+    if selection == "coverage":
+        return cover_modes(trajs, np.ones(len(trajs)))[0]
+    return select_modes(trajs, np.ones(len(trajs)), rng)[0]
 CHUNK = 64  # windows per CVAE pass: N samples of each in memory at once
 
 
@@ -37,7 +44,7 @@ def _cases(scenes, recordings, n_frames):
 
 
 def predict_cases(predictor, cost_model, scenes, routeset, recordings, conditional=True, n_particles=1000, seed=0,
-                  pair_stride=1, **filter_kw):
+                  pair_stride=1, selection="coverage", **filter_kw):
     """Predict and score every case.
 
     Parameters
@@ -50,6 +57,9 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
         ``{name: Recording}`` at 10 Hz (:func:`~particlepred.io.read_tracks`), the ground truth.
     conditional : bool
         The ego's recorded future as its plan.
+    selection : {"coverage", "kmeans"}
+        How six modalities are taken from a set: :func:`~particlepred.evaluation.interpret.cover_modes`
+        or :func:`~particlepred.evaluation.interpret.select_modes`.
 
     Returns
     -------
@@ -59,6 +69,8 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
         ``n_cases``, ``n_windows_skipped`` (the recording lacks the target somewhere in the case),
         ``methods`` (minADE, minFDE, MR per method) and ``by_scenario``.
     """
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
     a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
     n10 = 2 * F
     cases = _cases(scenes, recordings, n10)
@@ -76,7 +88,7 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
                 f.reset()
             r = f.step(scenes, w, ego_plan=a["ego_xy"][w, H : H + F] if conditional else None)
             if cases[w] is not None:
-                per["particlepred"][w] = select_modes(to_10hz(r.pred_xy, last[w]), np.ones(len(r.pred_xy)), rng)[0]
+                per["particlepred"][w] = _modes(selection, to_10hz(r.pred_xy, last[w]), rng)
                 chosen.append(w)
     chosen = np.array(sorted(chosen), dtype=int)
     # the CVAE alone, unconditioned: its samples reduced to six modalities the same way
@@ -87,7 +99,7 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
         out = predictor.sample(batch, routeset, n_particles, torch.Generator().manual_seed(int(seed) + lo))
         for j, w in enumerate(ws):
             rng = np.random.default_rng(pair_seed(seed, scenes.pair_keys()[w]) + int(a["t0"][w]))
-            per["cvae"][w] = select_modes(to_10hz(out["xy"][j, :, 0], last[w]), np.ones(n_particles), rng)[0]
+            per["cvae"][w] = _modes(selection, to_10hz(out["xy"][j, :, 0], last[w]), rng)
     if len(chosen):
         kf = kf_prior(scenes.take(chosen), 0, F, predictor.kf, predictor.noise_prior)[0]
         dt10 = 0.1 * np.arange(1, n10 + 1)
@@ -116,5 +128,5 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
     scenario = scenes.meta.get("scenario", "unknown")
     n_windows = int(sum(len(scenes.pair_windows(pk)) for pk in pairs))
     return rows, {"n_cases": int(len(chosen)), "n_windows_skipped": n_windows - int(len(chosen)),
-                  "horizon_s": round(F * 0.2, 6), "conditional": bool(conditional), "methods": methods,
+                  "horizon_s": round(F * 0.2, 6), "conditional": bool(conditional), "selection": selection, "methods": methods,
                   "by_scenario": {scenario: methods}}
