@@ -48,3 +48,21 @@ def test_the_3s_cost_under_the_1s_model_is_refused(parts):
 def test_matching_artifacts_pass(parts):
     pred, cost, rs = parts
     assert PredictionFilter(pred, cost, rs, n_particles=50).model.predictor is pred
+
+
+def test_the_time_step_comes_from_the_model(parts):
+    """The stream's grid and the regime's switching follow the model's own step, not a constant."""
+    import dataclasses
+
+    from particlepred.smc.stream import ObservationBuffer
+
+    pred, cost, rs = parts
+    fast_pred, fast_cost = copy.deepcopy(pred), copy.deepcopy(cost)
+    fast_pred.kf = tuple(dataclasses.replace(k, dt=0.1) for k in pred.kf)
+    fast_cost.dt = 0.1
+    f = PredictionFilter(fast_pred, fast_cost, rs, n_particles=50).track(1, 2)
+    assert f.dt == 0.1 and f.buffer.dt == 0.1 and f.ratio.dt == 0.1
+    assert f.buffer.grid(1.0).round(6).tolist() == [0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+    with pytest.raises(ValueError, match="grid steps 0.2 s, the model 0.1 s"):
+        f.track(1, 2, buffer=ObservationBuffer())
+    assert PredictionFilter(pred, cost, rs, n_particles=50).track(1, 2).buffer.dt == 0.2

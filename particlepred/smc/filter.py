@@ -37,7 +37,7 @@ from particlepred.smc.model import PairModel
 from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
 from particlepred.smc.status import Flag, UpdateReason, UpdateStatus
-from particlepred.smc.stream import DT, TIME_TOL_S
+from particlepred.smc.stream import TIME_TOL_S
 
 
 @dataclass
@@ -150,7 +150,9 @@ class PredictionFilter:
                                d.get("rational_scale") if rational_scale is None else rational_scale)
         self.predictor, self.cost_model, self.routeset = predictor, cost_model, routeset
         self.n, self.weighting = n_particles, weighting
-        self.ratio = RegimePosterior.from_settings(d, concentration=concentration, dt=DT) if ratio is None else ratio
+        # the model's own step (its prior's KF; PairModel checked that the cost plans on the same)
+        self.dt = float(cost_model.dt)
+        self.ratio = RegimePosterior.from_settings(d, concentration=concentration, dt=self.dt) if ratio is None else ratio
         self.resampler = resampler
         self.rng = np.random.default_rng(seed)
         self.torch_generator = torch.Generator().manual_seed(seed)
@@ -211,9 +213,9 @@ class PredictionFilter:
         if rs.scenario != scenario:
             raise DataError(f"{routes}: route set is for {rs.scenario!r}, not {scenario!r}")
         pred, cm = CVAEPredictor.load(model), CostModel.load(cost)
-        if pred.n_future != round(horizon / DT) or cm.n_steps != pred.n_future:
+        if pred.n_future != round(horizon / cm.dt) or cm.n_steps != pred.n_future:
             raise DataError(f"{model} and {cost}: not both {horizon:g} s (the model predicts "
-                            f"{pred.n_future * DT:g} s, the cost plans {cm.n_steps * DT:g} s)")
+                            f"{pred.n_future * cm.dt:g} s, the cost plans {cm.n_steps * cm.dt:g} s)")
         return cls(pred, cm, rs, n_particles=n_particles, seed=seed, **kw)
 
     def __getstate__(self):
@@ -300,7 +302,9 @@ class PredictionFilter:
         from particlepred.smc.stream import ObservationBuffer
 
         self.pair = tuple(_track_key(i) for i in (ego_id, pred_id))
-        self.buffer = ObservationBuffer() if buffer is None else buffer
+        self.buffer = ObservationBuffer(dt=self.dt) if buffer is None else buffer
+        if abs(self.buffer.dt - self.dt) > 1e-9:
+            raise ValueError(f"the buffer's grid steps {self.buffer.dt} s, the model {self.dt} s")
         self.reset()
         return self
 
@@ -399,10 +403,10 @@ class PredictionFilter:
             flag(msg, UpdateReason.NO_NEW_OBSERVATION, self._stepped)
             return done(UpdateReason.NO_NEW_OBSERVATION, self._stepped, msg)
         out, n_steps = None, 0
-        # model steps on the grid anchored at the last one, every DT, as far as the pair is
+        # model steps on the grid anchored at the last one, every dt, as far as the pair is
         # observed: a slow feed may owe two, a fast one none until the next grid time
-        while self._stepped is not None and t >= self._stepped + DT - TIME_TOL_S:
-            T = self._stepped + DT
+        while self._stepped is not None and t >= self._stepped + self.dt - TIME_TOL_S:
+            T = self._stepped + self.dt
             window = self.buffer.window(*self.pair, t=T)
             if window is None:  # a gap the buffer does not bridge: start again at t (below)
                 flag(f"pair {self.pair}: no history at t={T:.2f} (a gap); restarting at t={t}, rho not updated",
@@ -427,7 +431,7 @@ class PredictionFilter:
             return done(how, t, f"the stream {'restarted after a gap' if gap else 'started'} at t={t}", out, n_steps)
         if out is None:
             return done(UpdateReason.BEFORE_NEXT_GRID_TIME, t,
-                        f"observed to t={t}; the next model step is at t={self._stepped + DT:g}")
+                        f"observed to t={t}; the next model step is at t={self._stepped + self.dt:g}")
         msg = (f"model step at t={out.t:g}" + (f" ({n_steps} steps)" if n_steps > 1 else "")
                + ("" if out.ratio_updated else ", rho not updated"))
         return done(UpdateReason.ASSIMILATED, out.t, msg, out, n_steps)

@@ -297,7 +297,7 @@ def _buffer_state(buf):
         if o.covariance is not None:
             cov[k], has[k] = np.asarray(o.covariance, dtype=np.float64), True
     config = {"n_hist": buf.n_hist, "n_surr": buf.n_surr, "surr_radius_m": float(buf.surr_radius_m),
-              "forget_s": float(buf.forget_s), "meta": buf.meta}
+              "forget_s": float(buf.forget_s), "dt": float(buf.dt), "meta": buf.meta}
     return {"buffer.present": 1, "buffer.config": json.dumps(config),
             "buffer.ids": json.dumps([_id_json(i) for i in ids]),
             "buffer.counts": np.array([len(buf.tracks[i]) for i in ids], dtype=np.int64),
@@ -311,14 +311,14 @@ def _read_buffer(rd):
     from collections import deque
 
     from particlepred.adapters import Observation
-    from particlepred.smc.stream import ObservationBuffer
+    from particlepred.smc.stream import DT, ObservationBuffer
 
     if not rd.number("buffer.present", bool):
         return None
     c = rd.json("buffer.config")
     try:
         buf = ObservationBuffer(int(c["n_hist"]), int(c["n_surr"]), float(c["surr_radius_m"]),
-                                forget_s=float(c["forget_s"]))
+                                forget_s=float(c["forget_s"]), dt=float(c.get("dt", DT)))
         buf.meta = dict(c["meta"])
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"state_dict: 'buffer.config' is malformed ({type(exc).__name__}: {exc})") from None

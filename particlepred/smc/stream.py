@@ -43,15 +43,23 @@ class ObservationBuffer:
         Surrounding vehicles kept per window, nearest first, within this distance of ego or pred.
     forget_s : float
         A track whose last observation is this much older than the newest one is dropped.
+    dt : float
+        The model's step, s: the grid's spacing (the filter passes its model's own).
     """
 
-    def __init__(self, n_hist=6, n_surr=6, surr_radius_m=30.0, scenario="stream", routes=(), forget_s=FORGET_S):
+    def __init__(self, n_hist=6, n_surr=6, surr_radius_m=30.0, scenario="stream", routes=(), forget_s=FORGET_S,
+                 dt=DT):
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a finite time step > 0, got {dt!r}")
         self.n_hist, self.n_surr, self.surr_radius_m, self.forget_s = n_hist, n_surr, surr_radius_m, forget_s
+        self.dt = float(dt)
+        # raw observations kept: the grid plus room for a gap at its start
+        self.keep_s = max(KEEP_S, (n_hist - 1) * self.dt + MAX_GAP_S + TIME_TOL_S)
         self.tracks = {}
         self.latest = -np.inf  # the newest observation time seen
         self._jump = None  # a far-ahead time seen once, waiting for a second observation to confirm it
         self.meta = {"scenario": scenario, "files": ["stream"], "routes": list(routes),
-                     "criteria": {"n_hist": n_hist, "n_future": 0, "dt": DT}}
+                     "criteria": {"n_hist": n_hist, "n_future": 0, "dt": self.dt}}
 
     def add(self, ob):
         """Append an observation; returns None, or why it was dropped."""
@@ -80,13 +88,13 @@ class ObservationBuffer:
                 problem = f"implausible jump of {jump:.0f} m in {ob.t - buf[-1].t:.2f} s, dropped"
             else:
                 buf.append(ob)
-                while buf and buf[0].t < ob.t - KEEP_S:
+                while buf and buf[0].t < ob.t - self.keep_s:
                     buf.popleft()
         return None if problem is None else f"track {ob.track_id} at t={ob.t}: {problem}"
 
     def grid(self, t):
         """The history's grid times ending at ``t`` (n_hist,), oldest first."""
-        return t - DT * np.arange(self.n_hist - 1, -1, -1)
+        return t - self.dt * np.arange(self.n_hist - 1, -1, -1)
 
     def last_time(self, track_id):
         buf = self.tracks.get(_key(track_id))
