@@ -28,7 +28,7 @@ imports the CLI.
 
 __version__ = "0.1.0"
 
-from particlepred.errors import DataError, MapError, ParticlepredError
+from particlepred.errors import DataError, MapError, OutputError, ParticlepredError
 
 # the filter and its parts, loaded on first use (PEP 562) so that ``import particlepred`` does
 # not pull torch or numba in
@@ -48,7 +48,7 @@ _LAZY = {
     "RouteSet": "particlepred.geometry.routeset",
 }
 
-__all__ = ["DataError", "MapError", "ParticlepredError", "__version__", *_LAZY]
+__all__ = ["DataError", "MapError", "OutputError", "ParticlepredError", "__version__", *_LAZY]
 
 #: The package's layers, lowest first (see the docstring above); tests/test_layering.py holds them.
 LAYERS = (

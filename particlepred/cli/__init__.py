@@ -152,6 +152,9 @@ def build_parser():
     p.add_argument("--n-particles", type=_int_at_least(10, MAX_PARTICLES), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1)
     p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
+    p.add_argument("--keep-tol", type=_float_in(0.01, 50.0), default=0.2,
+                   help="plan tolerance, m: learned samples whose ego ends this close to the plan are kept; "
+                        "recorded in the settings as the filter's default")
     p.set_defaults(func=cmd_fit_regime)
 
     from particlepred.cli.experiments import add_parsers

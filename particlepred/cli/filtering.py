@@ -120,12 +120,12 @@ def cmd_fit_regime(args):
     grid = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05)
     # INTERACTION's positions are smoothed: 1 mm of observation noise, added to any tracker's own
     kw = dict(n_particles=args.n_particles, seed=args.seed, pair_stride=args.pair_stride, null_sigma_m=sigma,
-              obs_sigma_m=0.001, rational_scale=scale)
+              obs_sigma_m=0.001, rational_scale=scale, keep_tol_m=args.keep_tol)
     bw = evaluate_filter(pred, cost, sc, rs, methods=("filter",), bandwidths=grid, **kw)["log_l_learned_by_bandwidth"]
     h = float(max(bw, key=bw.get))
     ev = evaluate_filter(pred, cost, sc, rs, methods=("filter", "filter_null_rational"), bandwidth_m=h, **kw)
     out = {"format": "particlepred-regime-1", "horizon_s": round(F * 0.2, 6), "bandwidth_m": h,
-           "obs_floor_m": 0.001, "null_sigma_m": sigma.tolist(), "rational_scale": scale.tolist(),
+           "obs_floor_m": 0.001, "keep_tol_m": args.keep_tol, "null_sigma_m": sigma.tolist(), "rational_scale": scale.tolist(),
            "bandwidth_loglik": bw}
     for name, key in (("irl", "filter"), ("null", "filter_null_rational")):
         streams = [np.array(s).reshape(-1, 2) for s in ev["log_l"][key] if len(s)]

@@ -104,7 +104,10 @@ class PredictionFilter:
     seed : int
         Seeds the filter's numpy and torch generators.
     keep_tol_m, min_survivors : float, int
-        Plan conditioning (:class:`~particlepred.smc.model.PairModel`).
+        Plan conditioning (:class:`~particlepred.smc.model.PairModel`); ``keep_tol_m`` defaults
+        to the horizon's setting in ``models/regime-ft/`` (0.2 m at 1 s, 1 m at 3 s, chosen on
+        validation: the ego's spread at 3 s is so much wider that 0.2 m kept 1-2 % of the
+        samples, and the learned part collapsed onto its 20-sample floor).
     obs_sigma_m : float, optional
         Observation noise added to every observation's own covariance when it is scored (a
         floor; default from ``models/regime-ft/``).
@@ -139,10 +142,11 @@ class PredictionFilter:
     """
 
     def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
-                 seed=0, keep_tol_m=0.2, min_survivors=20, obs_sigma_m=None, temperature=1.0,
+                 seed=0, keep_tol_m=None, min_survivors=20, obs_sigma_m=None, temperature=1.0,
                  weighting="mixture", rational="irl", bandwidth_m=None, null_sigma_m=None, rational_scale=None,
                  concentration=None):
         d = pretrained_settings(predictor.n_future, rational)
+        keep_tol_m = d["keep_tol_m"] if keep_tol_m is None else keep_tol_m
         self.model = PairModel(predictor, cost_model, routeset, n_particles, keep_tol_m, min_survivors, weighting,
                                temperature, rational, d.get("null_sigma_m") if null_sigma_m is None else null_sigma_m,
                                d["bandwidth_m"] if bandwidth_m is None else bandwidth_m,

@@ -204,7 +204,8 @@ def fit_regime(log_l, rho0_grid=None, rate_grid=None, dt=0.2, concentrations=(2.
     return best[0], best[1], best[2], table
 
 
-DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "concentration": 2.0, "bandwidth_m": 0.02, "obs_floor_m": 0.001}
+DEFAULTS = {"rho0": 0.5, "switch_rate": 0.5, "concentration": 2.0, "bandwidth_m": 0.02, "obs_floor_m": 0.001,
+            "keep_tol_m": 0.2}
 
 
 def settings_path(n_future):
@@ -215,8 +216,8 @@ def settings_path(n_future):
 
 
 def pretrained_settings(n_future, rational="irl"):
-    """ρ₀, λ, the learned density's bandwidth, the observation floor and the null's spread for a
-    horizon, as ``particlepred fit-regime`` fitted them on the validation recordings; the
+    """ρ₀, λ, the learned density's bandwidth, the observation floor, the null's spread and the
+    plan tolerance (``keep_tol_m``) for a horizon, as ``particlepred fit-regime`` fitted them on the validation recordings; the
     built-in :data:`DEFAULTS` where no file is shipped. ``rational="null"`` gives the null
     hypothesis' own ρ₀ and λ."""
     import json
@@ -226,7 +227,10 @@ def pretrained_settings(n_future, rational="irl"):
     if path.exists():
         try:
             obj = json.loads(path.read_text())
-            out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale") if k in obj})
+            out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale", "keep_tol_m")
+                        if k in obj})
+            if not (isinstance(out["keep_tol_m"], (int, float)) and math.isfinite(out["keep_tol_m"]) and out["keep_tol_m"] > 0):
+                raise ValueError(f"keep_tol_m must be a distance > 0 m, got {out['keep_tol_m']!r}")
             src = obj.get("null" if rational == "null" else "irl", {})
             out.update({k: float(src[k]) for k in ("rho0", "switch_rate", "concentration") if k in src})
         except (OSError, ValueError, TypeError, KeyError) as exc:
