@@ -78,6 +78,10 @@ class _OSQPSubproblem:
         # add the safety terms' curvature by updating P's values in place
         iu = np.triu_indices(n)
         self.P0 = Hq + 2 * rho * np.eye(n)
+        # the QP's unconstrained minimiser is -P0⁻¹ q: where it satisfies the bounds it is the
+        # QP's optimum exactly, and most subproblems far from the bounds need no solver at all
+        self.P0_inv = np.linalg.inv(self.P0)
+        self.L = np.tril(np.ones((F, F)))
         self.P = sparse.coo_matrix((self.P0[iu], iu), shape=(n, n)).tocsc()
         self._rows, self._cols = self.P.indices.copy(), np.repeat(np.arange(n), np.diff(self.P.indptr))
         self._curved = False
@@ -109,6 +113,10 @@ class _OSQPSubproblem:
 
     def solve(self, q_lin, lo, hi, vlo, H_extra=None):
         n = 2 * self.F
+        if H_extra is None:
+            x = -self.P0_inv @ q_lin
+            if (x >= lo).all() and (x <= hi).all() and (self.dt * (self.L @ x[: self.F]) >= vlo).all():
+                return x, "optimal"
         if H_extra is not None or self._curved:
             P = self.P0 if H_extra is None else self.P0 + H_extra
             self.solver.update(Px=P[self._rows, self._cols])
