@@ -9,16 +9,33 @@ controls in block layout (u_a, u_w), (2F,).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
-from particlepred.planning.features import (GAP_SCALE_M, NONLINEAR, controls_from_states, offsets, rollout,
+from particlepred.planning.features import (GAP_SCALE_M, NONLINEAR, controls_from_states, offsets,
                                            rollout_matrices, stacked_matrices)
 
 
 def _path_args(p):
-    a = np.ascontiguousarray
-    return (a(p.path_s, dtype=np.float64), a(p.path_xy, dtype=np.float64), a(p.path_heading, dtype=np.float64),
-            a(p.pred_offsets, dtype=np.float64), a(p.ego_circles, dtype=np.float64), float(p.r_sum), GAP_SCALE_M)
+    """The kernels' path and footprint arguments of ``p``, made once per problem (the SCP asks
+    for them at every iterate)."""
+    if "path_args" not in p.cache:
+        a = np.ascontiguousarray
+        p.cache["path_args"] = (a(p.path_s, dtype=np.float64), a(p.path_xy, dtype=np.float64),
+                                a(p.path_heading, dtype=np.float64), a(p.pred_offsets, dtype=np.float64),
+                                a(p.ego_circles, dtype=np.float64), float(p.r_sum))
+    return p.cache["path_args"] + (GAP_SCALE_M,)
+
+
+@lru_cache(maxsize=64)
+def _step_jacobian(F, dt):
+    """B (F, 2, 2F): ∂(s_t, d_t)/∂x of the linear rollout (read-only)."""
+    Bs, Bd = rollout_matrices(F, dt)
+    B = np.zeros((F, 2, 2 * F))
+    B[:, 0, :F], B[:, 1, F:] = Bs, Bd
+    B.flags.writeable = False
+    return B
 
 
 def to_block(u):
@@ -68,14 +85,13 @@ class Cost:
         from particlepred.planning import _kernels
 
         F = p.n
-        _, s, d = rollout(np.stack([x[:F], x[F:]], -1), p)
-        phi, g, h = _kernels.interaction_derivs(s, d, *_path_args(p))
         Bs, Bd = rollout_matrices(F, p.dt)
+        s, d = p.s_nom + Bs @ x[:F], p.d_nom + Bd @ x[F:]  # the rollout's positions (rollout())
+        phi, g, h = _kernels.interaction_derivs(s, d, *_path_args(p))
         grad = np.concatenate([g[:, :, 0].T @ Bs, g[:, :, 1].T @ Bd], -1)
         if not hessian:
             return phi.sum(0), grad, None
-        B = np.zeros((F, 2, 2 * F))
-        B[:, 0, :F], B[:, 1, F:] = Bs, Bd
+        B = _step_jacobian(F, p.dt)
         return phi.sum(0), grad, np.einsum("tai,tmab,tbj->mij", B, h, B)
 
     def safety(self, x, p, hessian=False):

@@ -89,7 +89,8 @@ class RationalDensity:
         if mpc.cost.w_nl.any() and not result.fallback:
             hn = mpc.cost.nonlinear(x, problem, hessian=True)[2]
             if np.isfinite(hn).all():  # else (a bad state) the habit terms' spread alone
-                H += sum(w * positive_part(h) for w, h in zip(mpc.cost.w_nl, hn) if w)
+                # a term whose curvature is exactly 0 (no penetration: the collision term) needs no eigh
+                H += sum(w * positive_part(h) for w, h in zip(mpc.cost.w_nl, hn) if w and h.any())
         cov_x = np.linalg.inv(H)
         cov_x = 0.5 * (cov_x + cov_x.T)
         F = problem.n
