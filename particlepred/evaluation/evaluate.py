@@ -47,7 +47,7 @@ def _probabilistic(samples, gt, rng):
 
 def situations(batch):
     """Each window's situation in the pair frame, by the vehicles' arc length s relative to
-    the cross point: the ego on its entry (s < -5 m), at the cross point (|s| <= 5 m) or past
+    the cross point: the ego on its entry (s < -5 m), at the cross point (``|s| <= 5 m``) or past
     it; the pred before the cross point or past it (the frame does not say whether a pred
     past it stays on the ring or leaves)."""
     s_pred, s_ego = batch.s_now[:, 0], batch.s_now[:, 1]

@@ -45,7 +45,7 @@ def horizon_nll(samples, truth, floor_m=0.01):
 
     The kernel's covariance follows Scott's rule in two dimensions, the set's covariance times
     n^(-1/3), with n the number of distinct particles (resampling copies them), plus
-    ``floor_m``² so that a set collapsed on one point still has a density.
+    ``floor_m`` squared so that a set collapsed on one point still has a density.
 
     Examples
     --------

@@ -6,7 +6,7 @@ iteration
 
 1. assigns every training track to its route set: the routes that contain the whole track
    (all points within ``max_d`` laterally, inside the path's ends, moving forwards), keeping
-   those whose mean |d| is within ``tie_m`` of the best. A track cut by the file boundary
+   those whose mean ``|d|`` is within ``tie_m`` of the best. A track cut by the file boundary
    keeps every route that agrees with the part it shows;
 2. for each route, takes the lateral offsets d(s) of its tracks and their Gaussian-kernel
    mean along s, shrunk towards 0 where few points fall (``n0`` pseudo-points at d = 0);
@@ -32,7 +32,7 @@ TIE_M = 0.3
 
 
 def route_sets(routeset, tracks, max_d=CONSISTENT_D_M, tie_m=TIE_M, margin=END_MARGIN_M):
-    """Route set of each trajectory, and its mean |d| on every route.
+    """Route set of each trajectory, and its mean ``|d|`` on every route.
 
     Parameters
     ----------
@@ -44,7 +44,7 @@ def route_sets(routeset, tracks, max_d=CONSISTENT_D_M, tie_m=TIE_M, margin=END_M
     member : ndarray of bool, shape (K, R)
         True for the routes a trajectory drove (possibly several, or none).
     mean_d : ndarray, shape (K, R)
-        Mean |d| of each trajectory on each route (inf where inconsistent).
+        Mean ``|d|`` of each trajectory on each route (inf where inconsistent).
 
     Examples
     --------

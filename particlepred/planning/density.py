@@ -25,7 +25,7 @@ stores it beside the null's spread, which is calibrated the same way), and
 
 **Scoring an observation.** :meth:`RationalDensity.logpdf_xy` scores a Cartesian point at a
 step: it is moved to the path frame, and the density carries the Jacobian of that map,
-|det ∂(s, d)/∂(x, y)| = 1 / |1 − κ d|; a tracker's position covariance Σ is rotated into the
+``|det ∂(s, d)/∂(x, y)| = 1 / |1 − κ d|``; a tracker's position covariance Σ is rotated into the
 path frame (J Σ Jᵀ) and added. :class:`RationalMixture` mixes the density over the route
 posterior's candidate paths, so a route error is not charged to the rational hypothesis.
 """

@@ -15,7 +15,7 @@ distribution, and its variance never exceeds that of the habit terms alone, a fl
 depends on the fitted habits rather than a hand-set eigenvalue. θ ≥ 0 is kept by L-BFGS-B
 bounds.
 
-The rollout from controls to positions is linear with |det ∂(s, d)/∂u| = dt^{3F}, whatever the
+The rollout from controls to positions is linear with ``|det ∂(s, d)/∂u|`` = dt^{3F}, whatever the
 nominal, so :func:`position_loglik` scores the demonstrations' future positions (s, d) on their
 path, a quantity that does not depend on the control parameterisation or the initial state.
 """

@@ -12,7 +12,7 @@ region (1 to start, doubled after an accepted step, halved after a rejected one)
 if the true cost fell.
 
 Bounds, on the absolute controls: braking up to 4 m/s² (the paper's), accelerating up to
-2.5 m/s², |lateral speed| <= 1 m/s, v >= 0. Each box bound is widened to include the nominal's
+2.5 m/s², ``|lateral speed| <= 1 m/s``, v >= 0. Each box bound is widened to include the nominal's
 own value where the nominal exceeds it (the KF's extrapolation of a real driver is feasible by
 definition); v >= 0 is kept as it is, so a braking nominal that would reverse stops instead.
 
@@ -185,7 +185,7 @@ class MPC:
     solver : str
         cvxpy solver for the ``"cvxpy"`` backend.
     tol : float
-        Stop when an accepted step lowers C by less than ``tol`` · max(1, |C|).
+        Stop when an accepted step lowers C by less than ``tol`` · ``max(1, |C|)``.
     """
 
     def __init__(self, cost_model, n_steps=None, max_iter=15, backend="osqp", solver="OSQP", tol=1e-5):

@@ -46,7 +46,7 @@ def frenet_roundtrip_max(scenes, routeset, max_d=10.0):
 
 
 def refpath_offset(scenes):
-    """p50 and p95 of |d| of the scene vehicles on their own route, each point counted once."""
+    """p50 and p95 of ``|d|`` of the scene vehicles on their own route, each point counted once."""
     d = np.concatenate([np.abs(scenes.arrays[f"{r}_sd"][..., 1].ravel()[_unique_points(scenes, r)]) for r in ("ego", "pred")])
     if len(d) == 0:
         return {"p50": None, "p95": None}
