@@ -105,7 +105,7 @@ class PredictionFilter:
         Seeds the filter's numpy and torch generators.
     keep_tol_m, min_survivors : float, int
         Plan conditioning (:class:`~particlepred.smc.model.PairModel`); ``keep_tol_m`` defaults
-        to the horizon's setting in ``models/regime-ft/`` (0.2 m at 1 s, 1 m at 3 s, chosen on
+        to the horizon's setting in ``models/regime-ft/`` (0.5 m at 1 s, 1 m at 3 s, chosen on
         validation: the ego's spread at 3 s is so much wider that 0.2 m kept 1-2 % of the
         samples, and the learned part collapsed onto its 20-sample floor).
     obs_sigma_m : float, optional
@@ -381,17 +381,36 @@ class PredictionFilter:
             self._raised.append(fl)
 
     def _update(self, z, ego_plan):
+        self._ingest(z)
+        return self._drive(self._advance(ego_plan))
+
+    def _drive(self, steps):
+        """Run a step generator (:meth:`_advance`, :meth:`_step`, :meth:`_propose`) to its end,
+        answering each CVAE request ``(one, plan)`` with this filter's own draw. A caller that
+        steps many pairs at once (:mod:`~particlepred.smc.multipair`) answers them batched instead."""
+        try:
+            req = next(steps)
+            while True:
+                req = steps.send(self.model.learned(*req, self.torch_generator))
+        except StopIteration as stop:
+            return stop.value
+
+    def _ingest(self, z):
+        """Add ``z`` to the buffer, flagging what it drops."""
+        for ob in [z] if hasattr(z, "track_id") else list(z):
+            problem = self.buffer.add(ob)
+            if problem is not None:
+                self._flag(problem, UpdateReason.OBSERVATION_REJECTED, getattr(ob, "t", float("nan")),
+                           getattr(ob, "track_id", None))
+
+    def _advance(self, ego_plan):
+        """The model steps the buffer now owes the pair (a generator: see :meth:`_drive`)."""
         flag = self._flag
 
         def done(reason, t, message, result=None, n_steps=0):
             self.status = UpdateStatus(reason, float(t), message, result, n_steps, tuple(self._raised))
             return result
 
-        for ob in [z] if hasattr(z, "track_id") else list(z):
-            problem = self.buffer.add(ob)
-            if problem is not None:
-                flag(problem, UpdateReason.OBSERVATION_REJECTED, getattr(ob, "t", float("nan")),
-                     getattr(ob, "track_id", None))
         t_e, t_p = (self.buffer.last_time(i) for i in self.pair)
         if t_e is None or t_p is None:
             unseen = " and ".join(f"{role} {tid!r}" for role, tid, tt in zip(("ego", "pred"), self.pair, (t_e, t_p))
@@ -417,7 +436,7 @@ class PredictionFilter:
                      UpdateReason.RESTARTED_AFTER_GAP, T)
                 self._stepped, self._previous, self._restarting = None, None, True
                 break
-            out = self._assimilate_and_step(window, T, ego_plan)
+            out = yield from self._assimilate_and_step(window, T, ego_plan)
             n_steps += 1
         if self._stepped is None:  # the first step of a stream, or after a gap
             window = self.buffer.window(*self.pair, t=t)
@@ -428,7 +447,7 @@ class PredictionFilter:
                 return done(UpdateReason.NOT_READY, t, f"pair {self.pair}: a history does not cover the 1 s before "
                                                        f"t={t}" + (" (after a gap)" if gap else ""))
             self._previous = None
-            out = self._assimilate_and_step(window, t, ego_plan)
+            out = yield from self._assimilate_and_step(window, t, ego_plan)
             n_steps += 1
             gap, self._restarting = getattr(self, "_restarting", False), False
             how = UpdateReason.RESTARTED_AFTER_GAP if gap else UpdateReason.STARTED
@@ -442,13 +461,14 @@ class PredictionFilter:
 
     def _assimilate_and_step(self, window, T, ego_plan):
         """One model step at grid time ``T``: the pred's position there scores the last
-        prediction (with its nearest observation's covariance), then the set for after ``T``."""
+        prediction (with its nearest observation's covariance), then the set for after ``T``
+        (a generator: see :meth:`_drive`)."""
         cov = self.buffer.covariance_at(self.pair[1], T)  # the position itself is the window's last point
         if cov is not None and not (np.shape(cov) == (2, 2) and np.isfinite(cov).all()):
             self._flag(f"pred {self.pair[1]} at t={T}: covariance is not a finite 2x2 matrix, ignored",
                  UpdateReason.COVARIANCE_IGNORED, T, self.pair[1])
             cov = None
-        res = self.step(window, 0, ego_plan, obs_cov=cov)
+        res = yield from self._step(window, 0, ego_plan, obs_cov=cov)
         res.t = T
         self._stepped = T  # only once the step ran: a refused plan leaves the stream where it was
         return res
@@ -480,8 +500,9 @@ class PredictionFilter:
         one, plan = self._checked(window, 0, ego_plan)
         if not same:  # a forecast between model steps leaves the stream's random numbers as they were
             saved = self.rng.bit_generator.state, self.torch_generator.get_state()
-        res = self._propose(one, plan, self.last.ratio_updated if same else False,
-                            self.last.log_l if same else (float("nan"), float("nan")), lambda name: None, keep=same)
+        res = self._drive(self._propose(one, plan, self.last.ratio_updated if same else False,
+                                        self.last.log_l if same else (float("nan"), float("nan")), lambda name: None,
+                                        keep=same))
         if not same:
             self.rng.bit_generator.state = saved[0]
             self.torch_generator.set_state(saved[1])
@@ -497,6 +518,10 @@ class PredictionFilter:
         new observation (the window's last history point) is scored (:meth:`update` passes the
         nearest Observation's own).
         """
+        return self._drive(self._step(scenes, w, ego_plan, obs_cov))
+
+    def _step(self, scenes, w, ego_plan=None, obs_cov=None):
+        """:meth:`step` as a generator (see :meth:`_drive`)."""
         tick = [time.perf_counter()]
 
         def lap(name):
@@ -512,7 +537,7 @@ class PredictionFilter:
             self.ratio.predict()
             updated = self.ratio.update(*log_l)
         lap("ratio_update")
-        return self._propose(one, plan, updated, log_l, lap)
+        return (yield from self._propose(one, plan, updated, log_l, lap))
 
     def _checked(self, scenes, w, ego_plan):
         """The one-window set and the plan, validated before any state changes."""
@@ -533,10 +558,12 @@ class PredictionFilter:
     def _propose(self, one, plan, updated, log_l, lap, keep=True):
         """Steps 1–5 on the one-window set: the particle set for the horizon after its last time.
         With ``keep`` it becomes the last prediction (and the densities the next observation is
-        scored under); without, the filter's state other than its generators is left as it was."""
+        scored under); without, the filter's state other than its generators is left as it was.
+        A generator: it yields ``(one, plan)`` once and takes the CVAE's :class:`~particlepred.smc.model.Learned`
+        back (:meth:`_drive` draws it from this filter's torch generator)."""
         m = self.model
         H = one.n_hist
-        lrn = m.learned(one, plan, self.torch_generator)
+        lrn = yield one, plan
         lap("features_route_posterior_cvae")
         rat = m.rational(one, lrn.plan, lrn.route, lrn.batch.route_probs[0, 0], self._last_u)
         lap("mpc_and_density")
