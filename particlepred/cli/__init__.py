@@ -20,6 +20,7 @@ from particlepred.resources import models_dir
 from particlepred.smc.regime import MIN_SWITCH_RATE
 
 OBS_SIGMA = _float_in(0.0, 10.0)  # m: an observation noise floor
+TRACKER_NOISE = _float_in(0.0, 10.0)  # m: a tracker's position noise (0: none)
 
 
 def build_parser():
@@ -52,9 +53,9 @@ def build_parser():
     p.add_argument("--exclude-entrance", type=int, help="leave out windows whose ego enters from this lanelet")
     p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
     p.add_argument("--epochs", type=_int_at_least(1), default=400)
-    p.add_argument("--beta", type=float, default=0.1, help="KL weight")
+    p.add_argument("--beta", type=_float_in(0.0, 1e3), default=0.1, help="KL weight, in [0, 1000]")
     p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
-    p.add_argument("--tracker-noise", type=float, default=0.0,
+    p.add_argument("--tracker-noise", type=TRACKER_NOISE, default=0.0,
                    help="also train on the windows as a KF tracker on positions with up to this noise (m) delivers them")
     p.add_argument("--copies", type=_int_at_least(1), default=1,
                    help="with --tracker-noise: training holds this many copies of the clean windows, each with its own tracked copy")
@@ -103,7 +104,7 @@ def build_parser():
     p.add_argument("--irl", help="IRL cost file: adds the MPC as a method and the cost check")
     p.add_argument("--cost-figure", type=_png, help="PNG comparing optimal, recorded and colliding futures with their costs")
     p.add_argument("--filter", action="store_true", help="also stream the prediction filter along every pair (needs --irl)")
-    p.add_argument("--tracker-noise", type=float, default=0.0,
+    p.add_argument("--tracker-noise", type=TRACKER_NOISE, default=0.0,
                    help="score on histories as a KF tracker on positions with this noise (m) delivers them")
     p.add_argument("--filter-particles", type=_int_at_least(10, MAX_PARTICLES), default=1000)
     p.add_argument("--pair-stride", type=_int_at_least(1), default=1, help="with --filter: every n-th pair")
@@ -209,8 +210,11 @@ def main(argv=None):
         return 2
     from particlepred._interrupt import handling
 
+    from particlepred.cli.common import check_outputs
+
     try:
         with handling(f"particlepred {args.command}: interrupted"):  # a real Ctrl-C: one line, exit 130
+            check_outputs(args)  # before any work: a bad output path is refused in a moment
             args.func(args)
     except (ParticlepredError, OSError) as exc:
         print(f"particlepred {args.command}: error: {exc}", file=sys.stderr)

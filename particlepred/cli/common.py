@@ -36,10 +36,69 @@ def _load_routes(args):
 
 
 def check_horizons(cost, pred, args):
-    """One line when the cost file (``args.irl``) and the model (``args.model``) differ in horizon."""
+    """One line when the cost file (``args.irl``) and the model (``args.model``) differ in horizon,
+    time step or scenario; and the regime settings of the model's horizon, read and checked
+    now, before any work (the filter reads them once the scenes are built)."""
     if cost.n_steps != pred.n_future:
         raise ParticlepredError(f"{args.irl}: the cost plans {cost.n_steps * cost.dt:g} s, {args.model} predicts "
                                 f"{pred.n_future * 0.2:g} s; pass the cost of the model's horizon")
+    steps = {round(float(k.dt), 9) for k in pred.kf}
+    if steps != {round(cost.dt, 9)}:
+        raise ParticlepredError(f"{args.irl}: the cost steps {cost.dt:g} s, {args.model} steps "
+                                f"{', '.join(f'{v:g}' for v in sorted(steps))} s")
+    a, b = cost.meta.get("scenario"), pred.meta.get("scenario")
+    if a and b and a != b:
+        raise ParticlepredError(f"{args.irl}: the cost is for {a!r}, {args.model} for {b!r}")
+    from particlepred.smc.regime import pretrained_settings
+
+    pretrained_settings(pred.n_future)
+
+
+def _output_file(path, flag):
+    """Refuse, before any work, an output file the writer could not create."""
+    if path is None:
+        return
+    if not str(path).strip():
+        raise ParticlepredError(f"{flag}: empty path")
+    real = os.path.realpath(path)
+    if os.path.isdir(real):
+        raise ParticlepredError(f"{flag} {path}: is a directory, not a file to write")
+    parent = os.path.dirname(real) or "."
+    if not os.path.isdir(parent):
+        raise ParticlepredError(f"{flag} {path}: folder {parent} does not exist")
+
+
+def _output_dir(path, flag):
+    """Refuse, before any work, an output folder that is a file or has no parent folder."""
+    if path is None:
+        return
+    if not str(path).strip():
+        raise ParticlepredError(f"{flag}: empty path")
+    real = os.path.realpath(path)
+    if os.path.exists(real) and not os.path.isdir(real):
+        raise ParticlepredError(f"{flag} {path}: exists and is not a folder")
+    parent = os.path.dirname(real) or "."
+    if not os.path.isdir(parent):
+        raise ParticlepredError(f"{flag} {path}: folder {parent} does not exist")
+
+
+FOLDER_OUTPUTS = {("train", "out"), ("demo", "out_dir")}
+
+
+def check_outputs(args):
+    """Every output path of a command (``--json``, ``--out``, ``--figure``, ``--cost-figure``,
+    ``--out-dir``), checked before any work: a directory where a file goes, a missing folder,
+    an empty path are one line, and nothing is written."""
+    for key in ("json", "out", "figure", "cost_figure", "out_dir"):
+        if not hasattr(args, key):
+            continue
+        flag = "--" + key.replace("_", "-")
+        check = _output_dir if (args.command, key) in FOLDER_OUTPUTS else _output_file
+        check(getattr(args, key), flag)
+    for key in ("model", "irl", "routes", "files", "val_files", "data_dir", "pair", "interaction_from", "features"):
+        value = getattr(args, key, None)
+        if isinstance(value, str) and not value.strip():
+            raise ParticlepredError(f"--{key.replace('_', '-')}: empty value")
 
 
 def _scenes_for(files, routes, n_future):

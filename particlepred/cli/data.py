@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from particlepred.cli.common import _load_routes, _scenes_for, write_json
+from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, write_json
 from particlepred.cli.filtering import _stream_pair
 from particlepred.errors import ParticlepredError
 
@@ -47,7 +47,24 @@ def cmd_demo(args):
     from particlepred.scenes.summary import summarize
     from particlepred.viz import plot_roundabout_scene, save_figure
 
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from particlepred.resources import models_dir
+
     args.data_dir = args.data_dir or str(data_dir())
+    model = Path(args.model) if args.model else models_dir() / "cvae-ft-1s"
+    cost = Path(args.irl) if args.irl else models_dir() / "irl-ft" / "cost.json"
+    for given, path in ((args.model, model), (args.irl, cost)):
+        if given and not path.exists():
+            raise ParticlepredError(f"{path}: no such model")
+    loaded = None
+    if model.exists() and cost.exists():  # loaded and checked before any work
+        from particlepred.learning.predictor import CVAEPredictor
+        from particlepred.planning.irl import CostModel
+
+        loaded = CVAEPredictor.load(model), CostModel.load(cost)
+        check_horizons(loaded[1], loaded[0], SimpleNamespace(model=model, irl=cost))
     rs = _load_routes(args)
     map_path, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
@@ -62,16 +79,7 @@ def cmd_demo(args):
     acc, ahead = s["route_top1_accuracy"], s["route_top1_accuracy_ahead"]
     print(f"  route top-1 (full route): ego {acc['ego']:.3f}, pred {acc['pred']:.3f}; "
           f"(route ahead): ego {ahead['ego']:.3f}, pred {ahead['pred']:.3f}")
-    from pathlib import Path
-
     from particlepred._interrupt import staged_dir
-    from particlepred.resources import models_dir
-
-    model = Path(args.model) if args.model else models_dir() / "cvae-ft-1s"
-    cost = Path(args.irl) if args.irl else models_dir() / "irl-ft" / "cost.json"
-    for given, path in ((args.model, model), (args.irl, cost)):
-        if given and not path.exists():
-            raise ParticlepredError(f"{path}: no such model")
 
     streamed = None
     # every figure and JSON lands at once, when the demo has finished (an interrupt leaves none)
@@ -86,14 +94,12 @@ def cmd_demo(args):
             print(f"  figure: {out}")
         write_json(s, os.path.join(stage, "summary.json"))
         print(f"  summary: {os.path.join(args.out_dir, 'summary.json')}")
-        from particlepred.learning.predictor import CVAEPredictor
-        from particlepred.planning.irl import CostModel
         from particlepred.viz import plot_rho_history
 
-        if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and model.exists() and cost.exists():
+        if args.scenario == "DR_USA_Roundabout_FT" and scenes.n_windows and loaded is not None:
             first = scenes.subset_files(scenes.meta["files"][:1])
             print(f"prediction filter (N = 1000) along the longest pair of {first.meta['files'][0]}, ego plan = its recorded future:")
-            out, posts = _stream_pair(first, rs, CVAEPredictor.load(model), CostModel.load(cost))
+            out, posts = _stream_pair(first, rs, *loaded)
             write_json(out, os.path.join(stage, "stream.json"))
             streamed = out
             fig = plot_rho_history(out["steps"], posteriors=posts, title=f"{out['file']}: ego {out['ego_id']}, pred {out['pred_id']}")

@@ -19,7 +19,8 @@ from functools import cached_property
 import numpy as np
 
 from particlepred._atomic import atomic_path, writes_through
-from particlepred._integrity import checked_digest, sha256_file, verify_sha256
+from particlepred._integrity import checked_digest, checked_object, sha256_file, verify_sha256
+from particlepred._integrity import checked_fields, is_int, is_number, number_list
 from particlepred.errors import DataError
 from particlepred.geometry.refpath import ReferencePath
 
@@ -190,31 +191,71 @@ class RouteSet:
         path = os.fspath(path)
         if not os.path.exists(path):
             raise DataError(f"{path}: route set file not found")
-        digest, side = _recorded_digest(path)
+        digest, side, desc = _recorded_digest(path)
         if digest is not None:  # before numpy parses a byte of it; no descriptor: an older or hand-made set
             verify_sha256(path, digest, side)
         try:
             with np.load(path, allow_pickle=False) as z:
+                if "header" not in z.files:
+                    raise DataError(f"{path}: corrupt route set (no header)")
                 header = json.loads(str(z["header"]))
-                if header.get("format") != FORMAT:
-                    raise DataError(f"{path}: not a particlepred route set (format {header.get('format')!r})")
+                _check_header(header, path)
+                n = len(header["names"])
+                expected = {"header"} | {f"{k}_{i}" for i in range(n) for k in ("xy", "lanelets", "lanelet_s", "ring")}
+                odd = sorted(set(z.files) ^ expected)
+                if odd:
+                    raise DataError(f"{path}: corrupt route set ({'missing' if odd[0] in expected else 'unknown'} "
+                                    f"array {odd[0]!r} for {n} routes)")
                 paths = []
                 for i, name in enumerate(header["names"]):
-                    paths.append(
-                        ReferencePath(
-                            z[f"xy_{i}"],
-                            name=name,
-                            lanelets=tuple(int(v) for v in z[f"lanelets_{i}"]),
-                            lanelet_s=z[f"lanelet_s_{i}"],
-                            ring_lanelets=tuple(int(v) for v in z[f"ring_{i}"]),
-                        )
-                    )
+                    arr = {k: z[f"{k}_{i}"] for k in ("xy", "lanelets", "lanelet_s", "ring")}
+                    kinds = {"xy": "f", "lanelet_s": "f", "lanelets": "iu", "ring": "iu"}
+                    bad = [k for k, v in arr.items() if v.dtype.kind not in kinds[k] or v.ndim != (2 if k == "xy" else 1)]
+                    if bad:
+                        raise DataError(f"{path}: route {name!r}: {bad[0]} has dtype {arr[bad[0]].dtype} and "
+                                        f"shape {arr[bad[0]].shape}")
+                    ls = arr["lanelet_s"]
+                    if len(ls) != len(arr["lanelets"]) or not np.isfinite(ls).all() or np.any(np.diff(ls) < 0):
+                        raise DataError(f"{path}: route {name!r}: lanelet_s must be one finite, increasing arc "
+                                        f"length per lanelet")
+                    paths.append(ReferencePath(arr["xy"], name=name, lanelets=tuple(int(v) for v in arr["lanelets"]),
+                                               lanelet_s=ls, ring_lanelets=tuple(int(v) for v in arr["ring"])))
+            rs = cls(header["scenario"], tuple(paths), np.asarray(header["prior"], dtype=np.float64), float(header["tau"]),
+                     header["meta"], int(header.get("extrapolate_steps", 0)))
         except DataError:
             raise
         except Exception as exc:  # zip, json, key and shape errors all mean a corrupt file
             raise DataError(f"{path}: corrupt route set ({type(exc).__name__}: {exc})") from None
-        return cls(header["scenario"], tuple(paths), np.asarray(header["prior"]), header["tau"], header["meta"],
-                   int(header.get("extrapolate_steps", 0)))
+        if desc is not None:  # the descriptor describes this set: the same scenario, routes and tau
+            for key, have in (("scenario", rs.scenario), ("n_routes", len(rs)), ("tau", rs.tau)):
+                if key in desc and not (desc[key] == have or (key == "tau" and abs(desc[key] - have) < 1e-9)):
+                    raise DataError(f"{side}: {key} {desc[key]!r} does not match the route set's {have!r}")
+        return rs
+
+
+HEADER_KEYS = {"format", "scenario", "names", "prior", "tau", "extrapolate_steps", "meta"}
+DESCRIPTOR = {"scenario": (str, None, None), "n_routes": (int, 1, 100_000), "tau": (float, 1e-6, 1e3),
+              "npz_sha256": (str, None, None), "meta": (dict, None, None)}
+
+
+def _check_header(h, path):
+    checked_object(h, path, "route set", FORMAT, HEADER_KEYS)
+    missing = sorted(HEADER_KEYS - {"extrapolate_steps"} - set(h))
+    if missing:
+        raise DataError(f"{path}: corrupt route set (missing header field {missing[0]!r})")
+    names = h["names"]
+    if not (isinstance(names, list) and names and all(isinstance(n, str) for n in names)):
+        raise DataError(f"{path}: corrupt route set (names must be a list of route names)")
+    if not isinstance(h["scenario"], str):
+        raise DataError(f"{path}: corrupt route set (scenario must be a string, got {h['scenario']!r})")
+    number_list(h["prior"], len(names), f"{path}: route prior", 0.0, 1e12)
+    if not is_number(h["tau"], 1e-6, 1e3):
+        raise DataError(f"{path}: corrupt route set (tau must be a number in (0, 1000] m, got {h['tau']!r})")
+    if not is_int(h.get("extrapolate_steps", 0), 0, 1000):
+        raise DataError(f"{path}: corrupt route set (extrapolate_steps must be an integer in [0, 1000], "
+                        f"got {h['extrapolate_steps']!r})")
+    if not isinstance(h["meta"], dict):
+        raise DataError(f"{path}: corrupt route set (meta must be an object)")
 
 
 def descriptor_path(path):
@@ -225,16 +266,28 @@ def descriptor_path(path):
 
 
 def _recorded_digest(path):
-    """(SHA-256 the descriptor records for ``path``, descriptor path), or (None, None) where there
-    is no descriptor or it records none (a set saved before descriptors carried one)."""
+    """(SHA-256 the descriptor records for ``path``, descriptor path, descriptor), or (None, None,
+    None) where there is no descriptor; a descriptor without a digest (a set saved before
+    descriptors carried one) gives (None, path, descriptor). A descriptor that is there but
+    broken (not JSON, not an object, a directory, a link loop, an unknown or mistyped field) is
+    one DataError line."""
     side = descriptor_path(path)
-    if side is None or not os.path.isfile(side):
-        return None, None
+    if side is None or not os.path.lexists(side):
+        return None, None, None
     try:
         with open(side) as fh:
             obj = json.load(fh)
     except (OSError, ValueError) as exc:
         raise DataError(f"{side}: corrupt route set descriptor ({type(exc).__name__}: {exc})") from None
-    if not isinstance(obj, dict) or DIGEST_KEY not in obj:
-        return None, None
-    return checked_digest(obj[DIGEST_KEY], DIGEST_KEY, side), side
+    if not isinstance(obj, dict):
+        raise DataError(f"{side}: corrupt route set descriptor (expected an object, got {type(obj).__name__})")
+    unknown = sorted(set(obj) - set(DESCRIPTOR))
+    if unknown:
+        raise DataError(f"{side}: unknown field {unknown[0]!r}")
+    if "meta" in obj and not isinstance(obj["meta"], dict):
+        raise DataError(f"{side}: meta must be an object")
+    checked_fields({k: v for k, v in obj.items() if k not in ("meta", DIGEST_KEY)},
+                   {k: v for k, v in DESCRIPTOR.items() if k not in ("meta", DIGEST_KEY)}, side)
+    if DIGEST_KEY not in obj:
+        return None, side, obj
+    return checked_digest(obj[DIGEST_KEY], DIGEST_KEY, side), side, obj

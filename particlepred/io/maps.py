@@ -14,7 +14,8 @@ from particlepred.errors import DataError, MapError
 __all__ = ["load_map", "routing_graph", "scenario_paths", "select_files"]
 
 _TRACK_FILE = re.compile(r"vehicle_tracks_(\d+)\.csv")
-_SPEC_ITEM = re.compile(r"(\d+)(?:-(\d+))?")
+_SPEC_ITEM = re.compile(r"([0-9]+)(?:-([0-9]+))?")  # ASCII digits: int() would take "０３３" too
+MAX_FILE_NUMBER = 99_999  # a range past this is a typo, not a selection (and would take minutes to list)
 #: How many of lanelet2's per-primitive errors to quote in a one-line message.
 _MAX_QUOTED = 2
 
@@ -194,6 +195,8 @@ def select_files(trackfile_dir: str | os.PathLike, spec: str | None = None) -> l
         lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
         if hi < lo:
             raise DataError(f"file selection {spec!r}: malformed range {item!r} (end < start)")
+        if hi > MAX_FILE_NUMBER:
+            raise DataError(f"file selection {spec!r}: {item!r} goes past file number {MAX_FILE_NUMBER}")
         numbers.update(range(lo, hi + 1))
     if not numbers:
         raise DataError(f"file selection {spec!r} selects no files")

@@ -29,12 +29,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from particlepred._atomic import atomic_path
+from particlepred._integrity import is_int, number_list
 from particlepred.errors import DataError
 from particlepred.stats import CHI2_2_90, mahalanobis2, rms_per_axis
 from particlepred.learning.features import ROLES
 
 FORMAT = "particlepred-calibration-1"
 FILE = "calibration.json"
+# a spread factor of 1e308 (or a KF sigma of 1e308 m) is no calibration: both stay in these bounds
+BOUNDS = {"scale": (1e-6, 1e6), "kf_sigma": (1e-6, 1e6)}  # wide: a small or early model may need large scales; finite and > 0 is the point
+META = {"n_windows": lambda v: is_int(v, 1, 10**9), "n_samples": lambda v: is_int(v, 1, 10**9),
+        "seed": lambda v: is_int(v, 0, 2**64), "files": lambda v: isinstance(v, list) and all(isinstance(f, str) for f in v),
+        "scenario": lambda v: isinstance(v, str), "command": lambda v: isinstance(v, str)}
+KEYS = {"format", "scale", "kf_sigma", *META}
 
 
 @dataclass
@@ -72,19 +79,31 @@ class Calibration:
     def load(cls, folder, n_future):
         """The folder's calibration, or None where it has none; a corrupt one is one DataError line."""
         path = os.path.join(folder, FILE)
-        if not os.path.exists(path):
+        if not os.path.lexists(path):  # a dangling link or a loop is a broken calibration, not none
             return None
         try:
             with open(path) as fh:
                 obj = json.load(fh)
-            if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-                raise ValueError(f"not a {FORMAT} file")
-            arrs = [np.array([obj[key][r] for r in ROLES], dtype=np.float64) for key in ("scale", "kf_sigma")]
-        except (OSError, ValueError, TypeError, KeyError) as exc:
+        except (OSError, ValueError) as exc:
             raise DataError(f"{path}: corrupt calibration ({type(exc).__name__}: {exc})") from None
-        for name, arr in zip(("scale", "kf_sigma"), arrs):
-            if arr.shape != (2, n_future) or not (np.isfinite(arr).all() and (arr > 0).all()):
-                raise DataError(f"{path}: {name} must hold {n_future} finite values > 0 per role")
+        if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+            raise DataError(f"{path}: corrupt calibration (not a {FORMAT} file)")
+        unknown = sorted(set(obj) - KEYS)
+        if unknown:
+            raise DataError(f"{path}: unknown field {unknown[0]!r}")
+        arrs = []
+        for key in ("scale", "kf_sigma"):
+            block = obj.get(key)
+            if not (isinstance(block, dict) and set(block) == set(ROLES)):
+                raise DataError(f"{path}: corrupt calibration ({key} must map exactly the roles {', '.join(ROLES)})")
+            lo, hi = BOUNDS[key]
+            try:
+                arrs.append(np.array([number_list(block[r], n_future, f"{key} {r}", lo, hi) for r in ROLES]))
+            except DataError as exc:
+                raise DataError(f"{path}: {key} must hold {n_future} finite values > 0 per role ({exc})") from None
+        for key, kind in META.items():
+            if key in obj and not kind(obj[key]):
+                raise DataError(f"{path}: {key} has the wrong type or range, got {obj[key]!r}")
         meta = {k: v for k, v in obj.items() if k not in ("format", "scale", "kf_sigma")}
         return cls(arrs[0], arrs[1], meta)
 

@@ -19,6 +19,7 @@ import torch
 
 from particlepred._atomic import atomic_path
 from particlepred._integrity import checked_digest, sha256_file, verify_sha256
+from particlepred._integrity import KF_SCHEMA, checked_fields, is_int, is_number, number_list, str_list
 from particlepred.errors import DataError
 from particlepred.kinematics import KFConfig
 from particlepred.learning.calibration import Calibration
@@ -33,31 +34,58 @@ DIGEST_KEY = "weights_sha256"  # config.json: the SHA-256 of weights.pt
 CVAE_SCHEMA = {"n_x": (int, 1, 4096), "n_future": (int, 1, 50), "n_surr_feat": (int, 1, 256), "z_dim": (int, 1, 256),
                "hidden": (int, 1, 2048), "surr_hidden": (int, 1, 1024), "dropout": (float, 0.0, 0.99),
                "beta": (float, 0.0, 1e3), "use_surr": (bool, None, None)}
-KF_SCHEMA = {"q": (float, 1e-9, 1e6), "r": (float, 1e-9, 1e3), "p_vel": (float, 1e-9, 1e6), "p_acc": (float, 1e-9, 1e6),
-             "dt": (float, 1e-3, 10.0)}
+STEP_S = 0.2  # the recordings' model step (5 Hz); a model's own is its prior KF's dt, one for all its filters
+# the training record beside the architecture (config.json's other keys), each of its type
+META_TYPES = {"scenario": str, "routeset": str, "command": str, "train_files": list, "val_files": list,
+              "train_config": dict, "history": dict}
 
 
 def _checked_fields(obj, schema, where):
-    """``obj`` (a dict) against ``schema``: known keys only, each of its type and within range."""
+    """``obj`` (a dict) against ``schema``: known keys only, every one present, each of its type and in range."""
+    return checked_fields(obj, schema, where, required=True)
+
+
+def _checked_noise_prior(obj, where, step=STEP_S):
+    """The ``noise_prior`` of a noise-aware model: levels and one complete KF per role and level."""
     if not isinstance(obj, dict):
         raise DataError(f"{where}: expected an object, got {type(obj).__name__}")
-    unknown = sorted(set(obj) - set(schema))
-    if unknown:
-        raise DataError(f"{where}: unknown field {unknown[0]!r}")
-    for key, (kind, lo, hi) in schema.items():
-        if key not in obj:
-            continue
-        v = obj[key]
-        if kind is bool:
-            ok = isinstance(v, bool)
-        elif kind is int:
-            ok = isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
-        else:
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and lo <= v <= hi
-        if not ok:
-            rng = "true or false" if kind is bool else f"{kind.__name__} in [{lo:g}, {hi:g}]"
-            raise DataError(f"{where}: {key} must be {rng}, got {v!r}")
-    return obj
+    extra, missing = sorted(set(obj) - {"pos_std", "kf"}), sorted({"pos_std", "kf"} - set(obj))
+    if extra or missing:
+        raise DataError(f"{where}: " + (f"unknown field {extra[0]!r}" if extra else f"missing field {missing[0]!r}"))
+    levels = number_list(obj["pos_std"], None, f"{where}: pos_std", 0.0, 100.0)
+    if levels != sorted(set(levels)):
+        raise DataError(f"{where}: pos_std must be distinct levels in increasing order")
+    kf = obj["kf"]
+    if not (isinstance(kf, list) and len(kf) == 2 and all(isinstance(r, list) and len(r) == len(levels) for r in kf)):
+        raise DataError(f"{where}: kf must list {len(levels)} filters per role (pred, ego)")
+    for role in kf:
+        for k in role:
+            _checked_fields(k, KF_SCHEMA, f"{where}: kf")
+            if abs(k["dt"] - step) > 1e-9:
+                raise DataError(f"{where}: kf dt must be the model's step {step:g} s, got {k['dt']!r}")
+    return len(levels)
+
+
+def _checked_meta(cfg, config, cpath, step=STEP_S):
+    """The training record: each known key of its type, the horizon that of ``n_future``."""
+    for key, kind in META_TYPES.items():
+        if key in cfg and not isinstance(cfg[key], kind):
+            raise DataError(f"{cpath}: {key} must be a {kind.__name__}, got {cfg[key]!r}")
+    for key in ("train_files", "val_files"):
+        if key in cfg:
+            str_list(cfg[key], f"{cpath}: {key}")
+    if "horizon_s" in cfg:
+        h = cfg["horizon_s"]
+        if not (is_number(h) and abs(h - config.n_future * step) < 1e-6):
+            raise DataError(f"{cpath}: horizon_s must be {config.n_future * step:g} "
+                            f"(n_future {config.n_future} steps of {step:g} s), got {h!r}")
+    for key in ("n_train_windows", "n_val_windows"):
+        if key in cfg and not is_int(cfg[key], 0, 10**9):
+            raise DataError(f"{cpath}: {key} must be an integer >= 0, got {cfg[key]!r}")
+    if cfg.get("exclude_entrance") is not None and not is_int(cfg["exclude_entrance"], 0, 10**12):
+        raise DataError(f"{cpath}: exclude_entrance must be a lanelet id or null, got {cfg['exclude_entrance']!r}")
+    if "tracker_noise_m" in cfg and not is_number(cfg["tracker_noise_m"], 0.0, 100.0):
+        raise DataError(f"{cpath}: tracker_noise_m must be a number in [0, 100], got {cfg['tracker_noise_m']!r}")
 
 
 class CVAEPredictor:
@@ -98,7 +126,11 @@ class CVAEPredictor:
         return x, torch.as_tensor(batch.surr, dtype=torch.float32), torch.as_tensor(batch.surr_mask)
 
     def batch(self, scenes, routeset, routes="posterior", targets=True):
-        """Model inputs for ``scenes`` (see :func:`particlepred.learning.features.build_batch`)."""
+        """Model inputs for ``scenes`` (see :func:`particlepred.learning.features.build_batch`);
+        scenes sampled at another step than the model's are refused in one line."""
+        dt = scenes.meta.get("criteria", {}).get("dt") if isinstance(scenes.meta, dict) else None
+        if dt is not None and abs(float(dt) - self.kf[0].dt) > 1e-9:
+            raise DataError(f"the scenes step {float(dt):g} s, the model {self.kf[0].dt:g} s: resample them or use a model of their step")
         return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
                            surroundings=self.model.config.use_surr, noise=self.noise_prior)
 
@@ -134,7 +166,13 @@ class CVAEPredictor:
             ``xy`` (W, n, 2, F, 2): Cartesian; ``routes`` (W, 2) and ``s0`` (W, 2) of the frame.
         """
         x, surr, mask = self.tensors(batch)
-        res = self.model.sample(x, surr, mask, n, generator).double().numpy() * self.y_scale(batch)[:, None]
+        return self.futures(batch, routeset, self.model.sample(x, surr, mask, n, generator), calibrated)
+
+    def futures(self, batch, routeset, raw, calibrated=True):
+        """What :meth:`sample` returns, from the network's normalised residuals ``raw``
+        (W, n, 2, F, 2), a torch tensor: for a caller that draws each window's latents itself
+        and decodes them in one pass (:mod:`particlepred.smc.multipair`)."""
+        res = raw.double().numpy() * self.y_scale(batch)[:, None]
         sd = batch.prior_sd[:, None] + res
         if calibrated and self.calibration is not None:
             sd = self.calibration.apply(sd)
@@ -179,12 +217,23 @@ class CVAEPredictor:
         try:
             with open(cpath) as fh:
                 cfg = json.load(fh)
+            if not isinstance(cfg, dict):
+                raise DataError(f"{cpath}: expected a JSON object, got {type(cfg).__name__}")
             if cfg.get("format") != FORMAT:
                 raise DataError(f"{cpath}: not a particlepred CVAE config (format {cfg.get('format')!r})")
+            for key in ("cvae", "kf"):
+                if key not in cfg:
+                    raise DataError(f"{cpath}: missing field {key!r}")
             config = CVAEConfig(**_checked_fields(cfg["cvae"], CVAE_SCHEMA, f"{cpath}: cvae"))
             if not (isinstance(cfg["kf"], list) and len(cfg["kf"]) == 2):
                 raise DataError(f"{cpath}: kf must list two filters (pred, ego)")
             kf = tuple(KFConfig(**_checked_fields(k, KF_SCHEMA, f"{cpath}: kf")) for k in cfg["kf"])
+            step = kf[0].dt  # the model's own step: every filter it holds steps the same
+            if any(abs(k.dt - step) > 1e-9 for k in kf):
+                raise DataError(f"{cpath}: kf dt must be one step for both filters, got {[k.dt for k in kf]}")
+            n_levels = _checked_noise_prior(cfg["noise_prior"], f"{cpath}: noise_prior", step) \
+                if cfg.get("noise_prior") is not None else None
+            _checked_meta(cfg, config, cpath, step)
             digest = checked_digest(cfg[DIGEST_KEY], DIGEST_KEY, cpath) if DIGEST_KEY in cfg else None
         except DataError:
             raise
@@ -196,6 +245,11 @@ class CVAEPredictor:
             state = torch.load(wpath, map_location="cpu", weights_only=True)
         except Exception as exc:
             raise DataError(f"{wpath}: corrupt model weights ({type(exc).__name__})") from None
+        if not isinstance(state, dict):
+            raise DataError(f"{wpath}: corrupt model weights (not a dict of tensors)")
+        odd = [k for k, v in state.items() if not (isinstance(v, torch.Tensor) and v.is_floating_point())]
+        if odd:
+            raise DataError(f"{wpath}: {odd[0]!r} is not a floating-point tensor")
         model = CVAE(config)
         try:
             model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})
@@ -203,16 +257,15 @@ class CVAEPredictor:
         except (RuntimeError, KeyError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise DataError(f"{wpath}: weights do not match {cpath} ({first})") from None
-        try:
-            n_levels = len(NoisePrior.from_dict(cfg["noise_prior"]).pos_std) if "noise_prior" in cfg else None
-        except (TypeError, KeyError, ValueError) as exc:
-            raise DataError(f"{cpath}: corrupt noise_prior ({type(exc).__name__}: {exc})") from None
-        bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        extra = sorted(k for k in state if not k.startswith("model.") and k not in ("x_mean", "x_std", "y_std"))
+        if extra:
+            raise DataError(f"{wpath}: unknown entry {extra[0]!r}")
+        bad = [k for k, v in state.items() if not torch.isfinite(v).all()]
         if bad:
             raise DataError(f"{wpath}: non-finite values in {bad[0]}")
         if not ((x_std > 0).all() and (y_std > 0).all()):
             raise DataError(f"{wpath}: the normalisation scales must be > 0")
-        if x_mean.shape != (config.n_x,) or y_std.shape[-3:] != (2, config.n_future, 2) or \
+        if x_mean.shape != (config.n_x,) or x_std.shape != (config.n_x,) or y_std.shape[-3:] != (2, config.n_future, 2) or \
                 y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
         meta = {k: v for k, v in cfg.items() if k not in ("format", DIGEST_KEY, "cvae", "kf")}

@@ -8,11 +8,11 @@ all the MPC and the rational density need beside a route set and the ego's plan.
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 
 from particlepred._atomic import atomic_path
+from particlepred._integrity import KF_SCHEMA, checked_fields, is_int, is_number
 from particlepred.errors import DataError
 from particlepred.kinematics import KFConfig
 from particlepred.planning.cost import Cost
@@ -107,21 +107,42 @@ class CostModel:
             hint = " (an older cost: refit it with `particlepred fit-irl`)" if fmt == "particlepred-irl-1" else ""
             raise DataError(f"{path}: not a {FORMAT} cost file{hint}")
         try:
-            names = check_names(tuple(obj["features"]))
+            feats = obj["features"]
+            if not (isinstance(feats, list) and all(isinstance(k, str) for k in feats)):
+                raise ValueError(f"features must be a list of names, got {feats!r}")
+            names = check_names(tuple(feats))
+            for key in ("theta", "scales"):
+                block = obj[key]
+                if not isinstance(block, dict):
+                    raise ValueError(f"{key} must map each feature to a number")
+                extra = sorted(set(block) - set(names))
+                if extra:
+                    raise ValueError(f"{key} has unknown feature {extra[0]!r}")
             theta = [obj["theta"][k] for k in names]
             scales = [obj["scales"][k] for k in names]
-            kf = obj["kf"]
-            nums = theta + scales + [kf[k] for k in ("q", "r", "p_vel", "p_acc", "dt")] + [obj["dt"]]
-            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in nums):
-                raise ValueError("theta, scales, kf and dt must be finite numbers")
+            if not all(is_number(v, 0.0, 1e6) for v in theta):
+                raise ValueError(f"theta must be finite numbers in [0, 1e6], got {_first_bad(theta, 0.0, 1e6)!r}")
+            if not all(is_number(v, 1e-9, 1e9) for v in scales):
+                raise ValueError(f"scales must be finite numbers in [1e-09, 1e+09], got {_first_bad(scales, 1e-9, 1e9)!r}")
+            kf = KFConfig(**checked_fields(obj["kf"], KF_SCHEMA, "kf", required=True))
             n_steps = obj["n_steps"]
-            if not (isinstance(n_steps, int) and not isinstance(n_steps, bool) and 1 <= n_steps <= 100):
+            if not is_int(n_steps, 1, 100):
                 raise ValueError(f"n_steps must be an integer in [1, 100], got {n_steps!r}")
-            if min(theta) < 0 or max(theta) > 1e6 or min(scales) <= 0 or kf["q"] <= 0 or kf["r"] <= 0 or obj["dt"] <= 0:
-                raise ValueError("theta must be in [0, 1e6], scales, kf q and r and dt > 0")
+            if not is_number(obj["dt"], 1e-3, 10.0):
+                raise ValueError(f"dt must be a number in [0.001, 10] s, got {obj['dt']!r}")
+            if obj["nominal"] not in NOMINALS or obj["v_des"] not in V_DES_RULES:
+                raise ValueError(f"nominal must be one of {NOMINALS} and v_des one of {V_DES_RULES}")
+            if "scenario" in obj and not isinstance(obj["scenario"], str):
+                raise ValueError(f"scenario must be a string, got {obj['scenario']!r}")
             meta = {k: v for k, v in obj.items()
                     if k not in ("format", "features", "theta", "scales", "n_steps", "dt", "nominal", "v_des", "kf")}
-            return cls(names, theta, scales, n_steps, obj["nominal"], KFConfig(**kf), obj["v_des"], obj["dt"], meta)
+            return cls(names, theta, scales, n_steps, obj["nominal"], kf, obj["v_des"], obj["dt"], meta)
+        except DataError as exc:  # a schema line names the field; add the file
+            raise DataError(f"{path}: corrupt IRL cost file ({exc})") from None
         except (KeyError, TypeError, ValueError) as exc:
             what = f"missing {exc}" if isinstance(exc, KeyError) else str(exc)
             raise DataError(f"{path}: corrupt IRL cost file ({what})") from None
+
+
+def _first_bad(values, lo, hi):
+    return next((v for v in values if not is_number(v, lo, hi)), None)

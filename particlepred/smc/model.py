@@ -187,7 +187,11 @@ class PairModel:
     def learned(self, one, plan, generator):
         """N CVAE samples of window 0 of ``one``, those consistent with ``plan`` kept."""
         batch = self.predictor.batch(one, self.routeset, "posterior", targets=False)
-        out = self.predictor.sample(batch, self.routeset, self.n, generator)
+        return self.kept(batch, self.predictor.sample(batch, self.routeset, self.n, generator), plan)
+
+    def kept(self, batch, out, plan):
+        """:meth:`learned` from the CVAE's samples ``out`` of window 0 of ``batch`` (what
+        ``predictor.sample`` returns): those consistent with ``plan`` kept."""
         pred_xy, ego_xy = out["xy"][0, :, 0], out["xy"][0, :, 1]
         if plan is None:
             keep, n_s, plan = np.arange(self.n), self.n, ego_xy.mean(0)

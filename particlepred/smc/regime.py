@@ -26,6 +26,7 @@ toward that cell's centre (0.0144 on a 101-point grid for ρ₀ = 0.01).
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -215,6 +216,48 @@ def settings_path(n_future):
     return models_dir() / "regime-ft" / f"regime-{n_future * 0.2:g}s.json"
 
 
+REGIME_FORMAT = "particlepred-regime-1"
+SETTINGS_KEYS = {"format", "horizon_s", "bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale",
+                 "bandwidth_loglik", "irl", "null", "scenario", "files", "model", "irl_cost", "command", "keep_tol_m"}
+# each hypothesis' fitted prior, in the ranges the command line accepts for them
+REGIME_SCHEMA = {"rho0": (float, 1e-9, 1 - 1e-9), "switch_rate": (float, MIN_SWITCH_RATE, 100.0),
+                 "concentration": (float, 0.1, 1000.0), "log_evidence_total": (float, -math.inf, math.inf),
+                 "n_steps": (int, 0, 10**12)}
+
+
+def check_settings(obj, n_future, path):
+    """Regime settings ``obj`` (read from ``path``) against their schema for a model of
+    ``n_future`` steps; every problem is one DataError line naming ``path`` and the field."""
+    from particlepred._integrity import checked_fields, checked_object, is_number, number_list
+    from particlepred.errors import DataError
+
+    checked_object(obj, path, "regime settings", REGIME_FORMAT, SETTINGS_KEYS)
+    if "horizon_s" in obj and not (is_number(obj["horizon_s"]) and abs(obj["horizon_s"] - n_future * 0.2) < 1e-6):
+        raise DataError(f"{path}: horizon_s must be {n_future * 0.2:g} for a model of {n_future} steps, "
+                        f"got {obj['horizon_s']!r}")
+    for key, lo, hi in (("bandwidth_m", 1e-6, 100.0), ("obs_floor_m", 0.0, 10.0), ("keep_tol_m", 0.0, 100.0)):
+        if key in obj and not is_number(obj[key], lo, hi):
+            raise DataError(f"{path}: {key} must be a number in [{lo:g}, {hi:g}] m, got {obj[key]!r}")
+    if "null_sigma_m" in obj:
+        number_list(obj["null_sigma_m"], n_future, f"{path}: null_sigma_m", 1e-9, 1e3)
+    if "rational_scale" in obj:
+        rs = obj["rational_scale"]
+        if not (isinstance(rs, list) and len(rs) == n_future):
+            raise DataError(f"{path}: rational_scale must list {n_future} (s, d) pairs")
+        for row in rs:
+            number_list(row, 2, f"{path}: rational_scale", 1e-9, 1e3)
+    if "bandwidth_loglik" in obj and not (isinstance(obj["bandwidth_loglik"], dict)
+                                          and all(is_number(v) for v in obj["bandwidth_loglik"].values())):
+        raise DataError(f"{path}: bandwidth_loglik must map bandwidths to finite numbers")
+    for name in ("irl", "null"):
+        if name in obj:
+            checked_fields(obj[name], REGIME_SCHEMA, f"{path}: {name}")
+    for key in ("scenario", "model", "irl_cost", "command"):
+        if key in obj and not isinstance(obj[key], str):
+            raise DataError(f"{path}: {key} must be a string, got {obj[key]!r}")
+    return obj
+
+
 def pretrained_settings(n_future, rational="irl"):
     """ρ₀, λ, the learned density's bandwidth, the observation floor, the null's spread and the
     plan tolerance (``keep_tol_m``) for a horizon, as ``particlepred fit-regime`` fitted them on the validation recordings; the
@@ -224,17 +267,15 @@ def pretrained_settings(n_future, rational="irl"):
 
     out = dict(DEFAULTS)
     path = settings_path(n_future)
-    if path.exists():
+    if os.path.lexists(path):  # a dangling link or a loop is a broken file, not a missing one
+        from particlepred.errors import DataError
+
         try:
             obj = json.loads(path.read_text())
-            out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale", "keep_tol_m")
-                        if k in obj})
-            if not (isinstance(out["keep_tol_m"], (int, float)) and math.isfinite(out["keep_tol_m"]) and out["keep_tol_m"] > 0):
-                raise ValueError(f"keep_tol_m must be a distance > 0 m, got {out['keep_tol_m']!r}")
-            src = obj.get("null" if rational == "null" else "irl", {})
-            out.update({k: float(src[k]) for k in ("rho0", "switch_rate", "concentration") if k in src})
-        except (OSError, ValueError, TypeError, KeyError) as exc:
-            from particlepred.errors import DataError
-
+        except (OSError, ValueError) as exc:
             raise DataError(f"{path}: corrupt regime settings ({type(exc).__name__}: {exc})") from None
+        check_settings(obj, n_future, path)
+        out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale") if k in obj})
+        src = obj.get("null" if rational == "null" else "irl", {})
+        out.update({k: float(src[k]) for k in ("rho0", "switch_rate", "concentration") if k in src})
     return out
