@@ -22,3 +22,16 @@ def ft_map_path():
 @pytest.fixture(scope="session")
 def ft_files():
     return sorted(str(p) for p in (data_dir() / "recorded_trackfiles" / FT).glob("vehicle_tracks_*.csv"))
+
+
+def hand_made(folder):
+    """Drop the manifest of a copied or saved artifact folder, as if the artifact were made or
+    edited by hand: the loaders then run the schema checks these tests probe, instead of
+    refusing the edit by its SHA-256 first (particlepred._manifest; tests/test_manifest.py
+    tests that refusal)."""
+    from particlepred import _manifest
+
+    p = __import__("pathlib").Path(folder) / _manifest.NAME
+    if p.exists():
+        p.unlink()
+    return folder

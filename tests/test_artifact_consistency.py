@@ -66,3 +66,18 @@ def test_the_time_step_comes_from_the_model(parts):
     with pytest.raises(ValueError, match="grid steps 0.2 s, the model 0.1 s"):
         f.track(1, 2, buffer=ObservationBuffer())
     assert PredictionFilter(pred, cost, rs, n_particles=50).track(1, 2).buffer.dt == 0.2
+
+
+def test_the_plan_tolerance_comes_from_the_regime_settings(parts):
+    """The fitted keep_tol_m of each horizon's settings is the filter's default (and an explicit
+    value wins)."""
+    import json
+
+    from particlepred.smc.regime import settings_path
+
+    pred, cost, rs = parts
+    shipped = json.loads(settings_path(pred.n_future).read_text())["keep_tol_m"]
+    assert PredictionFilter(pred, cost, rs, n_particles=50).model.keep_tol_m == shipped == 0.5
+    assert PredictionFilter(pred, cost, rs, n_particles=50, keep_tol_m=0.3).model.keep_tol_m == 0.3
+    three = PredictionFilter.from_pretrained(horizon=3.0, n_particles=50)
+    assert three.model.keep_tol_m == json.loads(settings_path(15).read_text())["keep_tol_m"] == 1.0

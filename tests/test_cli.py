@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import hand_made
 from particlepred.cli import main
 from particlepred.resources import data_dir
 
@@ -192,6 +193,7 @@ def test_calibrate_writes_beside_the_weights_and_refuses_training_recordings(tmp
 
     folder = tmp_path / "m"
     shutil.copytree(models_dir() / "cvae-ft-1s", folder)
+    hand_made(folder)  # edited below by hand (train_files)
     (folder / "calibration.json").unlink()
     r = run("evaluate", "--data-dir", str(data_dir()), "--files", "033", "--model", str(folder), "--n-samples", "10",
             "--json", str(tmp_path / "e.json"))

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import hand_made
+
 REPO = Path(__file__).resolve().parents[1]
 MODELS, DATA = REPO / "models", REPO / "data"
 FT = "DR_USA_Roundabout_FT"
@@ -40,6 +42,13 @@ def _read(path):
 
 def _write(path, obj):
     Path(path).write_text(json.dumps(obj))  # json.dumps writes NaN and Infinity, as a hostile file may
+
+
+def _flip(path, where):
+    """Flip one bit of the byte at the fraction ``where`` of the file."""
+    b = bytearray(Path(path).read_bytes())
+    b[int(len(b) * where)] ^= 0x01
+    Path(path).write_bytes(bytes(b))
 
 
 def _edit(path, fn):
@@ -89,17 +98,24 @@ class WS:
         self.out.mkdir(parents=True, exist_ok=True)
         self.env = {}
 
-    def model(self, name="cvae-ft-1s"):
+    # The copies drop their folder's SHA256SUMS (hand_made), so that a corrupted copy reaches
+    # the schema checks these cases probe; with ``manifest=True`` they keep it, and any edit is
+    # refused by its digest first (the MANIFEST_CASES).
+    def model(self, name="cvae-ft-1s", manifest=False):
         dst = self.root / name
         if not dst.exists():
             shutil.copytree(MODELS / name, dst)
+            if not manifest:
+                hand_made(dst)
         return dst
 
-    def cost(self, name="irl-ft"):
+    def cost(self, name="irl-ft", manifest=False):
         dst = self.root / name / "cost.json"
         if not dst.exists():
             dst.parent.mkdir()
             shutil.copy(MODELS / name / "cost.json", dst)
+            if manifest:
+                shutil.copy(MODELS / name / "SHA256SUMS", dst.parent / "SHA256SUMS")
         return dst
 
     def routes(self, scenario=FT):
@@ -119,6 +135,7 @@ class WS:
             for p in MODELS.iterdir():
                 if p.name == "regime-ft":
                     shutil.copytree(p, root / p.name)
+                    hand_made(root / p.name)
                 else:
                     os.symlink(p, root / p.name)
             self.env["PARTICLEPRED_MODELS"] = str(root)
@@ -774,11 +791,42 @@ COMBO_CASES = {
 }
 
 
+# ----------------------------------------------------------------------------- manifests
+def _shipped_model_edit(fn):
+    def case(ws):
+        m = ws.model(manifest=True)
+        fn(m)
+        return EVAL(ws, m)
+    return case
+
+
+def _shipped_cost_edit(fn):
+    def case(ws):
+        c = ws.cost(manifest=True)
+        fn(c)
+        return STREAM_COST(ws, c)
+    return case
+
+
+MANIFEST_CASES = {  # a copy of a shipped artifact, edited: refused by its SHA-256 before it is parsed
+    "config-one-weight-changed": _shipped_model_edit(
+        lambda m: _edit(m / "config.json", lambda c: _set(c, ["cvae", "dropout"], 0.2))),
+    "config-valid-but-retuned-kf": _shipped_model_edit(
+        lambda m: _edit(m / "config.json", lambda c: _set(c, ["kf", 0, "q"], 31.0))),
+    "weights-one-byte": _shipped_model_edit(lambda m: _flip(m / "weights.pt", 0.6)),
+    "calibration-one-scale": _shipped_model_edit(
+        lambda m: _edit(m / "calibration.json", lambda c: _set(c, ["scale", "pred", 0], 1.01))),
+    "manifest-garbled": _shipped_model_edit(lambda m: (m / "SHA256SUMS").write_text("not a manifest\n")),
+    "cost-theta-nudged": _shipped_cost_edit(lambda c: _edit(c, lambda o: _set(o, ["theta", "jerk"], 0.74))),
+}
+
+
 # each family of cases, and the file its message must name (None: any one line will do)
 FAMILIES = {"config": (CONFIG_CASES, None), "weights": (WEIGHTS_CASES, None),
             "calibration": (CALIBRATION_CASES, "calibration.json"), "cost": (COST_CASES, None),
             "routes": (ROUTES_CASES, None), "regime": (REGIME_CASES, "regime-1s.json"), "data": (DATA_CASES, None),
-            "argument": (ARG_CASES, None), "combination": (COMBO_CASES, None)}
+            "argument": (ARG_CASES, None), "combination": (COMBO_CASES, None),
+            "manifest": (MANIFEST_CASES, "SHA256SUMS")}
 CASES = [pytest.param(build, names, id=f"{family}-{name}")
          for family, (cases, names) in FAMILIES.items() for name, build in cases.items()]
 

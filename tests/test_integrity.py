@@ -11,6 +11,7 @@ import pytest
 
 from particlepred._integrity import sha256_file
 from particlepred.cli import main
+from conftest import hand_made
 from particlepred.errors import DataError
 from particlepred.geometry.routeset import RouteSet, descriptor_path
 from particlepred.learning.predictor import CVAEPredictor
@@ -30,7 +31,7 @@ def flip_byte(path, where=0.5):
 def model_copy(tmp_path):
     folder = tmp_path / "cvae"
     shutil.copytree(models_dir() / "cvae-ft-1s", folder)
-    return folder
+    return hand_made(folder)  # the weights' own digest is what these tests probe (the manifest: test_manifest.py)
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import hand_made
 from particlepred.errors import DataError
 from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.predictor import CVAEPredictor
@@ -83,6 +84,7 @@ def test_predictor_outputs_frenet_and_cartesian(tiny, embedded, ft_routes):
 def test_save_load_round_trip(tiny, tmp_path, embedded, ft_routes):
     pred, _ = tiny
     pred.save(tmp_path / "m")
+    hand_made(tmp_path / "m")
     back = CVAEPredictor.load(tmp_path / "m")
     _, va = embedded
     b = pred.batch(va, ft_routes, "posterior")
@@ -95,10 +97,12 @@ def test_corrupt_or_mismatched_model_files(tiny, tmp_path):
     pred, _ = tiny
     folder = tmp_path / "m"
     pred.save(folder)
+    hand_made(folder)
     (folder / "weights.pt").write_bytes(b"not a torch file")
     with pytest.raises(DataError, match="weights.pt.*corrupt"):
         CVAEPredictor.load(folder)
     pred.save(folder)
+    hand_made(folder)
     cfg = json.loads((folder / "config.json").read_text())
     cfg["cvae"]["hidden"] = 64  # a config from another model
     (folder / "config.json").write_text(json.dumps(cfg))
@@ -212,6 +216,7 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     b = pred.batch(vat, ft_routes, "posterior", targets=False)
     assert set(np.unique(b.levels)) == {0, 1, 2}
     pred.save(tmp_path / "m")
+    hand_made(tmp_path / "m")
     back = CVAEPredictor.load(tmp_path / "m")
     x1 = pred.sample(b, ft_routes, 3, torch.Generator().manual_seed(5))["xy"]
     x2 = back.sample(back.batch(vat, ft_routes, "posterior", targets=False), ft_routes, 3,
@@ -235,6 +240,7 @@ def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_p
     pred, _ = tiny
     folder = tmp_path / "m"
     pred.save(folder)
+    hand_made(folder)
     cfg = json.loads((folder / "config.json").read_text())
     if where == "cvae":
         cfg["cvae"][key] = value
@@ -262,6 +268,7 @@ def test_non_finite_or_zero_scaled_weights_are_refused(tiny, tmp_path):
     pred, _ = tiny
     folder = tmp_path / "m"
     pred.save(folder)
+    hand_made(folder)
     state = torch.load(folder / "weights.pt", weights_only=True)
     key = next(k for k in state if k.startswith("model."))
     state[key] = state[key] * float("nan")
@@ -270,6 +277,7 @@ def test_non_finite_or_zero_scaled_weights_are_refused(tiny, tmp_path):
     with pytest.raises(DataError, match="non-finite"):
         CVAEPredictor.load(folder)
     pred.save(folder)
+    hand_made(folder)
     state = torch.load(folder / "weights.pt", weights_only=True)
     state["x_std"] = state["x_std"] * 0
     torch.save(state, folder / "weights.pt")

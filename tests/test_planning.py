@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import hand_made
 from particlepred.errors import DataError
 from particlepred.geometry.refpath import ReferencePath
 from particlepred.kinematics import KFConfig
@@ -567,6 +568,7 @@ BAD = {
 def test_cost_file_errors_are_one_line_data_errors_naming_the_file(tmp_path, case):
     path = tmp_path / "cost.json"
     model().save(path)
+    hand_made(tmp_path)
     obj = json.loads(path.read_text())
     if case == "missing file":
         path = tmp_path / "none.json"

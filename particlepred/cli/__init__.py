@@ -208,13 +208,18 @@ def main(argv=None):
         print(f"particlepred {args.command}: error: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')!r} is not "
               "a positive integer; pass --threads", file=sys.stderr)
         return 2
+    import warnings
+
     from particlepred._interrupt import handling
+    from particlepred.cli.common import check_artifacts, check_outputs
 
-    from particlepred.cli.common import check_outputs
-
+    shown = warnings.formatwarning
+    # a warning (a modified artifact loaded as asked) is one line, like an error
+    warnings.formatwarning = lambda message, *a, **k: f"particlepred {args.command}: warning: {message}\n"
     try:
         with handling(f"particlepred {args.command}: interrupted"):  # a real Ctrl-C: one line, exit 130
             check_outputs(args)  # before any work: a bad output path is refused in a moment
+            check_artifacts(args)  # and a modified artifact, before torch is even imported
             args.func(args)
     except (ParticlepredError, OSError) as exc:
         print(f"particlepred {args.command}: error: {exc}", file=sys.stderr)
@@ -222,6 +227,8 @@ def main(argv=None):
     except KeyboardInterrupt:  # Ctrl-C: every file is written atomically, so none is left half-written
         print(f"particlepred {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = shown
     return 0
 
 

@@ -54,6 +54,28 @@ def check_horizons(cost, pred, args):
     pretrained_settings(pred.n_future)
 
 
+def check_artifacts(args):
+    """The SHA-256 of every file of the artifacts named on the command line (``--model``,
+    ``--irl``, ``--routes``) against its folder's manifest, before any heavy import: a
+    modified copy of a shipped artifact is refused in milliseconds (:mod:`particlepred._manifest`).
+    The loaders check again, and the shipped defaults are checked there."""
+    from particlepred import _manifest
+
+    if _manifest.allowed():  # the loaders warn, once per file
+        return
+    for flag in ("model", "irl", "routes"):
+        given = getattr(args, flag, None)
+        if not given or not isinstance(given, str):
+            continue
+        if os.path.isdir(given):
+            files = [os.path.join(given, f) for f in ("config.json", "weights.pt", "calibration.json")]
+        else:
+            files = [given] + ([os.path.splitext(given)[0] + ".json"] if given.endswith(".npz") else [])
+        for f in files:
+            if os.path.isfile(f):
+                _manifest.check(f)
+
+
 def _output_file(path, flag):
     """Refuse, before any work, an output file the writer could not create."""
     if path is None:

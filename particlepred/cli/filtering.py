@@ -138,6 +138,9 @@ def cmd_fit_regime(args):
         with open(tmp, "w") as fh:
             json.dump(out, fh, indent=2)
             fh.write("\n")
+    from particlepred import _manifest
+
+    _manifest.record(args.out)
     print(f"bandwidth {h} m; irl: rho0 {out['irl']['rho0']:.2f}, switch rate {out['irl']['switch_rate']:g}/s, "
           f"concentration {out['irl']['concentration']:g}; null: rho0 {out['null']['rho0']:.2f}, switch rate "
           f"{out['null']['switch_rate']:g}/s, concentration {out['null']['concentration']:g} -> {args.out}")

@@ -183,14 +183,24 @@ class RouteSet:
                 with open(tmp, "w") as fh:
                     json.dump(report, fh, indent=2)
                     fh.write("\n")
+            from particlepred import _manifest
+
+            _manifest.record(path, side)
         return report
 
     @classmethod
-    def load(cls, path):
-        """Read a set written by :meth:`save`; a missing or corrupt file raises DataError."""
+    def load(cls, path, allow_modified=None):
+        """Read a set written by :meth:`save`; a missing or corrupt file raises DataError (a
+        file modified since its folder's manifest too, unless ``allow_modified``)."""
+        from particlepred import _manifest
+
         path = os.fspath(path)
         if not os.path.exists(path):
             raise DataError(f"{path}: route set file not found")
+        side = descriptor_path(path)
+        for p in (path, side):
+            if p is not None and os.path.exists(p):
+                _manifest.check(p, allow_modified)
         digest, side, desc = _recorded_digest(path)
         if digest is not None:  # before numpy parses a byte of it; no descriptor: an older or hand-made set
             verify_sha256(path, digest, side)

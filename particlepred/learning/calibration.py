@@ -74,13 +74,21 @@ class Calibration:
             with open(tmp, "w") as fh:
                 json.dump(obj, fh, indent=2)
                 fh.write("\n")
+        from particlepred import _manifest
+
+        _manifest.record(os.path.join(folder, FILE))
 
     @classmethod
-    def load(cls, folder, n_future):
-        """The folder's calibration, or None where it has none; a corrupt one is one DataError line."""
+    def load(cls, folder, n_future, allow_modified=None):
+        """The folder's calibration, or None where it has none; a corrupt one is one DataError
+        line (a modified one too, unless ``allow_modified``: :mod:`particlepred._manifest`)."""
+        from particlepred import _manifest
+
         path = os.path.join(folder, FILE)
         if not os.path.lexists(path):  # a dangling link or a loop is a broken calibration, not none
             return None
+        if os.path.exists(path):
+            _manifest.check(path, allow_modified)
         try:
             with open(path) as fh:
                 obj = json.load(fh)

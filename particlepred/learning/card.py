@@ -45,6 +45,9 @@ def _probabilistic_rows(result):
     return rows
 
 
+CHECKSUMS = "## Checksums\n\n`SHA256SUMS` beside this card holds the SHA-256 of each of the artifact's files (`sha256sum -c SHA256SUMS` checks them by hand). Loading checks it and refuses a modified file in one line; `PARTICLEPRED_ALLOW_MODIFIED=1` (or `allow_modified=True` in the API) loads it with a warning, the schema checks still in force. The savers keep it up to date.\n"
+
+
 def write_card(folder, predictor, result=None, eval_command=None, name=None):
     """(Re)write ``folder/README.md``; with ``result`` (from ``evaluate``) it includes the metrics.
     ``name`` titles the card (default: the folder's name; a staged folder passes the final one)."""
@@ -100,6 +103,7 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         lines += _rmse_rows(result)
         lines += _probabilistic_rows(result)
         lines += ["", "```bash", f"{eval_command}", "```"]
+    lines += ["", CHECKSUMS.rstrip("\n")]
     with atomic_path(os.path.join(folder, "README.md")) as tmp:
         with open(tmp, "w") as fh:
             fh.write("\n".join(lines) + "\n")

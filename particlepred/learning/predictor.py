@@ -206,14 +206,24 @@ class CVAEPredictor:
                 json.dump(cfg, fh, indent=2)
         if self.calibration is not None:  # a calibrated model stays calibrated where it is saved
             self.calibration.save(folder)
+        from particlepred import _manifest
+
+        _manifest.record(os.path.join(folder, "weights.pt"), os.path.join(folder, "config.json"))
 
     @classmethod
-    def load(cls, folder):
-        """Load a model folder; a missing, corrupt or mismatched one raises DataError."""
+    def load(cls, folder, allow_modified=None):
+        """Load a model folder; a missing, corrupt or mismatched one raises DataError.
+
+        A file whose SHA-256 differs from the folder's manifest is refused unless
+        ``allow_modified`` (or ``$PARTICLEPRED_ALLOW_MODIFIED``; :mod:`particlepred._manifest`)."""
+        from particlepred import _manifest
+
         cpath, wpath = os.path.join(folder, "config.json"), os.path.join(folder, "weights.pt")
         for p in (cpath, wpath):
             if not os.path.exists(p):
                 raise DataError(f"{p}: model file not found")
+        for p in (cpath, wpath):  # before a byte of either is parsed
+            _manifest.check(p, allow_modified)
         try:
             with open(cpath) as fh:
                 cfg = json.load(fh)
@@ -269,4 +279,4 @@ class CVAEPredictor:
                 y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
             raise DataError(f"{wpath}: normalisation does not match {cpath}")
         meta = {k: v for k, v in cfg.items() if k not in ("format", DIGEST_KEY, "cvae", "kf")}
-        return cls(model, x_mean, x_std, y_std, kf, meta, Calibration.load(folder, config.n_future))
+        return cls(model, x_mean, x_std, y_std, kf, meta, Calibration.load(folder, config.n_future, allow_modified))

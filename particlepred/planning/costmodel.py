@@ -8,6 +8,7 @@ all the MPC and the rational density need beside a route set and the ego's plan.
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 
@@ -91,10 +92,18 @@ class CostModel:
             with open(tmp, "w") as fh:
                 json.dump(obj, fh, indent=2)
                 fh.write("\n")
+        from particlepred import _manifest
+
+        _manifest.record(path)
 
     @classmethod
-    def load(cls, path):
-        """Read a cost file; every problem is one :class:`~particlepred.errors.DataError` line."""
+    def load(cls, path, allow_modified=None):
+        """Read a cost file; every problem is one :class:`~particlepred.errors.DataError` line
+        (a file modified since its folder's manifest too, unless ``allow_modified``)."""
+        from particlepred import _manifest
+
+        if os.path.exists(path):
+            _manifest.check(path, allow_modified)
         try:
             with open(path) as fh:
                 obj = json.load(fh)

@@ -174,7 +174,7 @@ class PredictionFilter:
 
     @classmethod
     def from_pretrained(cls, scenario="DR_USA_Roundabout_FT", horizon=1.0, n_particles=1000, seed=0, model=None,
-                        cost=None, routes=None, **kw):
+                        cost=None, routes=None, allow_modified=None, **kw):
         """A filter with the shipped artifacts of a scenario and horizon: the route set
         (``models/refpaths/<scenario>.npz``), the default CVAE (``models/cvae-ft-1s`` or
         ``-3s``: noise-aware and calibrated) and the IRL cost (``models/irl-ft`` or ``irl-ft-3s``).
@@ -187,6 +187,9 @@ class PredictionFilter:
         n_particles, seed : int
         model, cost, routes : path, optional
             Override the CVAE folder, the cost file or the route set.
+        allow_modified : bool, optional
+            Load artifacts whose SHA-256 differs from their folder's manifest, with a warning
+            (default: ``$PARTICLEPRED_ALLOW_MODIFIED``; :mod:`particlepred._manifest`).
         **kw
             Passed to the constructor.
 
@@ -213,10 +216,10 @@ class PredictionFilter:
         model = models_dir() / f"cvae-ft-{tag}" if model is None else model
         cost = models_dir() / ("irl-ft" if horizon == 1.0 else "irl-ft-3s") / "cost.json" if cost is None else cost
         routes = routeset_path(scenario) if routes is None else routes
-        rs = RouteSet.load(routes)
+        rs = RouteSet.load(routes, allow_modified)
         if rs.scenario != scenario:
             raise DataError(f"{routes}: route set is for {rs.scenario!r}, not {scenario!r}")
-        pred, cm = CVAEPredictor.load(model), CostModel.load(cost)
+        pred, cm = CVAEPredictor.load(model, allow_modified), CostModel.load(cost, allow_modified)
         if pred.n_future != round(horizon / cm.dt) or cm.n_steps != pred.n_future:
             raise DataError(f"{model} and {cost}: not both {horizon:g} s (the model predicts "
                             f"{pred.n_future * cm.dt:g} s, the cost plans {cm.n_steps * cm.dt:g} s)")

@@ -268,14 +268,18 @@ def pretrained_settings(n_future, rational="irl"):
     out = dict(DEFAULTS)
     path = settings_path(n_future)
     if os.path.lexists(path):  # a dangling link or a loop is a broken file, not a missing one
+        from particlepred import _manifest
         from particlepred.errors import DataError
 
+        if os.path.exists(path):
+            _manifest.check(path)
         try:
             obj = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise DataError(f"{path}: corrupt regime settings ({type(exc).__name__}: {exc})") from None
         check_settings(obj, n_future, path)
-        out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale") if k in obj})
+        out.update({k: obj[k] for k in ("bandwidth_m", "obs_floor_m", "null_sigma_m", "rational_scale", "keep_tol_m")
+                    if k in obj})
         src = obj.get("null" if rational == "null" else "irl", {})
         out.update({k: float(src[k]) for k in ("rho0", "switch_rate", "concentration") if k in src})
     return out
