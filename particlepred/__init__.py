@@ -42,6 +42,8 @@ _LAZY = {
     "RegimePosterior": "particlepred.smc.regime",
     "FixedRatio": "particlepred.smc.ratio",
     "Recorder": "particlepred.smc.recorder",
+    "PairHistory": "particlepred.scenes.history",
+    "MultiPairFilter": "particlepred.smc.multipair",
     "Observation": "particlepred.adapters",
     "CostModel": "particlepred.planning.costmodel",
     "CVAEPredictor": "particlepred.learning.predictor",

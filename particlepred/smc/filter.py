@@ -514,6 +514,24 @@ class PredictionFilter:
             res.log_evidence = self.last.log_evidence
         return res
 
+    def step_history(self, history, ego_plan=None, obs_cov=None):
+        """:meth:`step` on a :class:`~particlepred.scenes.history.PairHistory`: the pair's last
+        second from any source (a user's own tracker), without a scene set.
+
+        Examples
+        --------
+        >>> from particlepred.resources import embedded_scenes
+        >>> from particlepred.scenes.history import PairHistory
+        >>> rs, sc = embedded_scenes()
+        >>> a, H = sc.arrays, sc.n_hist
+        >>> h = PairHistory(t=0.0, **{f"{r}_{k}": a[f"{r}_{k}"][0, :H] for r in ("ego", "pred") for k in ("xy", "v", "psi")},
+        ...                 ego_dims=a["ego_dims"][0], pred_dims=a["pred_dims"][0])
+        >>> f = PredictionFilter.from_pretrained(n_particles=100, seed=0)
+        >>> f.step_history(h, ego_plan=a["ego_xy"][0, H:]).pred_xy.shape
+        (100, 5, 2)
+        """
+        return self.step(history.to_scenes(), 0, ego_plan, obs_cov)
+
     def step(self, scenes, w, ego_plan=None, obs_cov=None):
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
 

@@ -21,7 +21,6 @@ from collections import deque
 import numpy as np
 
 from particlepred.limits import MAX_SPEED_MPS
-from particlepred.scenes.dataset import KEYS, OPTIONAL, SceneSet
 
 DT = 0.2
 FORGET_S = 2.0  # s: a track unseen this long is dropped from the buffer
@@ -143,9 +142,12 @@ class ObservationBuffer:
         t = self.last_time(track_id) if t is None else t
         return t is not None and self._at(track_id, self.grid(t)) is not None
 
-    def window(self, ego_id, pred_id, t=None):
-        """The one-window SceneSet of the pair on the grid ending at ``t`` (default: the older
-        of the two tracks' last times), or None until both histories cover it."""
+    def history(self, ego_id, pred_id, t=None):
+        """The pair's :class:`~particlepred.scenes.history.PairHistory` on the grid ending at
+        ``t`` (default: the older of the two tracks' last times), or None until both histories
+        cover it."""
+        from particlepred.scenes.history import PairHistory
+
         if t is None:
             t_e, t_p = self.last_time(ego_id), self.last_time(pred_id)
             if t_e is None or t_p is None:
@@ -156,18 +158,16 @@ class ObservationBuffer:
         got = {"ego": self._at(ego_id, times), "pred": self._at(pred_id, times)}
         if got["ego"] is None or got["pred"] is None:
             return None
-        a = {}
+        kw = {}
         for role, tid in (("ego", ego_id), ("pred", pred_id)):
             xy, v, psi, used = got[role]
             last = self.tracks[_key(tid)][-1]
-            a[f"{role}_xy"], a[f"{role}_v"], a[f"{role}_psi"] = xy[None], v[None], psi[None]
-            a[f"{role}_dims"] = np.array([[last.length, last.width]])
-            a[f"{role}_pos_std"] = np.array([_pos_std(used)])
-        now = {r: a[f"{r}_xy"][0, -1] for r in ("ego", "pred")}
-        t0 = t
+            kw.update({f"{role}_xy": xy, f"{role}_v": v, f"{role}_psi": psi,
+                       f"{role}_dims": (last.length, last.width), f"{role}_pos_std": _pos_std(used)})
+        now = {r: kw[f"{r}_xy"][-1] for r in ("ego", "pred")}
         near = []
         for tid, obs in self.tracks.items():
-            if tid in (_key(ego_id), _key(pred_id)) or obs[-1].t < t0 - MAX_GAP_S or obs[0].t > t0 + MAX_GAP_S:
+            if tid in (_key(ego_id), _key(pred_id)) or obs[-1].t < t - MAX_GAP_S or obs[0].t > t + MAX_GAP_S:
                 continue
             at = self._at(tid, times, partial=True)  # a neighbour's history as far back as it is covered
             if at is None or not np.isfinite(at[0][-1]).all():
@@ -175,23 +175,18 @@ class ObservationBuffer:
             dist = min(np.hypot(*(at[0][-1] - now[r])) for r in now)
             if dist <= self.surr_radius_m:
                 near.append((dist, tid, at))
-        sxy = np.full((1, K, H, 2), np.nan)
-        spsi = np.full((1, K, H), np.nan)
-        sdims = np.full((1, K, 2), np.nan)
+        sxy, spsi, sdims = np.full((K, H, 2), np.nan), np.full((K, H), np.nan), np.full((K, 2), np.nan)
         for k, (_, tid, at) in enumerate(sorted(near, key=lambda n: n[0])[:K]):
-            sxy[0, k], spsi[0, k] = at[0], at[2]
-            sdims[0, k] = (self.tracks[tid][-1].length, self.tracks[tid][-1].width)
-        a.update(surr_xy=sxy, surr_psi=spsi, surr_dims=sdims)
-        # Fields only a recorded future could fill stay neutral: nothing at inference reads them.
-        zeros = {"file": 0, "ego_id": _numeric(ego_id), "pred_id": _numeric(pred_id), "t0": int(round(t0 * 10)), "ego_route": 0,
-                 "pred_route": 0, "s0_ego": 0.0, "s0_pred": 0.0, "t_ego": np.nan, "t_pred": np.nan}
-        for k, v in zeros.items():
-            a[k] = np.array([v])
-        a["cross_xy"] = np.full((1, 2), np.nan)
-        a["ego_routes"] = a["pred_routes"] = np.zeros((1, max(len(self.meta["routes"]), 1)), bool)
-        a["ego_sd"] = a["pred_sd"] = np.full((1, H, 2), np.nan)
-        assert set(a) == set(KEYS) | set(OPTIONAL)
-        return SceneSet(a, self.meta)
+            sxy[k], spsi[k] = at[0], at[2]
+            sdims[k] = (self.tracks[tid][-1].length, self.tracks[tid][-1].width)
+        return PairHistory(t=t, surr_xy=sxy, surr_psi=spsi, surr_dims=sdims, ego_id=ego_id, pred_id=pred_id,
+                           dt=self.dt, **kw)
+
+    def window(self, ego_id, pred_id, t=None):
+        """:meth:`history` as the one-window SceneSet the models work on
+        (:meth:`~particlepred.scenes.history.PairHistory.to_scenes`), or None."""
+        h = self.history(ego_id, pred_id, t)
+        return None if h is None else h.to_scenes(self.n_surr, meta=self.meta)
 
 
 def _key(tid):
@@ -199,11 +194,6 @@ def _key(tid):
     import numbers
 
     return int(tid) if isinstance(tid, numbers.Integral) else tid
-
-
-def _numeric(tid):
-    """The id for the scene arrays' integer id fields (-1 for a non-integer id)."""
-    return _key(tid) if isinstance(_key(tid), int) else -1
 
 
 def _pos_std(obs):
