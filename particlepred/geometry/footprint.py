@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["circle_centres", "circle_radius", "min_gap", "overlaps", "per_step_gap"]
+__all__ = ["circle_centres", "circle_radius", "min_gap", "overlaps", "per_step_gap", "reach"]
 
 # Offsets of the three circle centres along the heading, in units of L/3.
 _OFFSETS = np.array([-1.0, 0.0, 1.0])
@@ -70,6 +70,18 @@ def circle_radius(length, width) -> np.ndarray:
     length = _positive("length", length)
     width = _positive("width", width)
     return np.hypot(length / 6.0, width / 2.0)
+
+
+def reach(length, width) -> np.ndarray:
+    """How far a footprint's circles reach from the vehicle's centre, m: L/3 + r. Two vehicles
+    whose centres are farther apart than the sum of their reaches cannot touch.
+
+    Examples
+    --------
+    >>> round(float(reach(4.5, 2.0)), 4)
+    2.75
+    """
+    return np.asarray(length, dtype=np.float64) / 3.0 + circle_radius(length, width)
 
 
 def circle_centres(xy, heading, length) -> np.ndarray:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from particlepred.geometry.footprint import overlaps
+from particlepred.geometry.footprint import overlaps, reach
 from particlepred.geometry.heading import path_heading
 from particlepred.smc.model import PairModel
 from particlepred.smc.regime import RegimePosterior, pretrained_settings
@@ -611,7 +611,10 @@ class PredictionFilter:
         he = path_heading(efull, one.arrays["ego_psi"][0, H - 1])
         L, W = one.arrays["pred_dims"][0]
         Le, We = one.arrays["ego_dims"][0]
-        hits = overlaps(cand_xy, hp, L, W, lrn.plan[None], he[None], Le, We)
+        # centres farther apart at every step than the footprints reach cannot touch: the
+        # usual case, where the footprint gaps of N particles need not be computed
+        apart = np.hypot(*(cand_xy - lrn.plan[None]).transpose(2, 0, 1)).min() > reach(L, W) + reach(Le, We) + 0.1
+        hits = np.zeros(len(cand_xy), bool) if apart else overlaps(cand_xy, hp, L, W, lrn.plan[None], he[None], Le, We)
         opt = rat.opt
         if keep:
             self._previous = m.densities(lrn, logw[:n_k], rat)

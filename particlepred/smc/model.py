@@ -59,6 +59,17 @@ def _shifted(u):
     return None if u is None else np.concatenate([u[1:], u[-1:]], 0)
 
 
+def _surely_apart(xy, p, cutoff):
+    """Whether every position (N, F, 2) is more than ``cutoff`` (m) beyond touching the ego's
+    plan at its step, counting both footprints' reach as the safety kernel does
+    (:func:`~particlepred.planning._kernels.interaction_values`)."""
+    ego = np.asarray(p.ego_circles, dtype=np.float64)  # (F, J, 2)
+    centre = ego.mean(1)
+    reach_e = np.hypot(*(ego - centre[:, None]).transpose(2, 0, 1)).max(1)  # (F,)
+    gap = np.hypot(*(xy - centre[None]).transpose(2, 0, 1)) - np.abs(p.pred_offsets).max() - reach_e - p.r_sum
+    return bool(np.isfinite(gap).all() and gap.min() > cutoff)
+
+
 def check_artifacts(predictor, cost_model, routeset):
     """Refuse artifacts that do not belong together, with one line naming both (a
     :class:`~particlepred.errors.DataError`): the model, the cost and the route set of one
@@ -276,7 +287,10 @@ class PairModel:
         elif self.weighting == "tempered":
             c = np.concatenate([share * self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety"), np.zeros(n_r)])
         else:
-            c_l = self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety", cutoff=SAFETY_CUTOFF_M)
+            # every learned sample farther from the plan than the cutoff at every step: the
+            # kernel would skip each of their steps, so their safety cost is exactly 0
+            c_l = (np.zeros(len(lrn.keep)) if _surely_apart(lrn.pred_xy[lrn.keep], p, SAFETY_CUTOFF_M + 1.0)
+                   else self.mpc.state_costs(lrn.s, lrn.d, p, terms="safety", cutoff=SAFETY_CUTOFF_M))
             if n_r:
                 # the reference: the least safety cost among the learned samples and the rational
                 # optima (the rational draws scatter around those)
