@@ -61,19 +61,48 @@ def check_artifacts(args):
     The loaders check again, and the shipped defaults are checked there."""
     from particlepred import _manifest
 
-    if _manifest.allowed():  # the loaders warn, once per file
-        return
-    for flag in ("model", "irl", "routes"):
-        given = getattr(args, flag, None)
-        if not given or not isinstance(given, str):
-            continue
-        if os.path.isdir(given):
-            files = [os.path.join(given, f) for f in ("config.json", "weights.pt", "calibration.json")]
-        else:
-            files = [given] + ([os.path.splitext(given)[0] + ".json"] if given.endswith(".npz") else [])
-        for f in files:
-            if os.path.isfile(f):
-                _manifest.check(f)
+    given = {flag: getattr(args, flag, None) for flag in ("model", "irl", "routes")}
+    given = {k: v for k, v in given.items() if v and isinstance(v, str)}
+    if not _manifest.allowed():  # else the loaders warn, once per file
+        for flag, path in given.items():
+            if os.path.isdir(path):
+                files = [os.path.join(path, f) for f in ("config.json", "weights.pt", "calibration.json")]
+            else:
+                files = [path] + ([os.path.splitext(path)[0] + ".json"] if path.endswith(".npz") else [])
+            for f in files:
+                if os.path.isfile(f):
+                    _manifest.check(f)
+    _check_torch_free(args, given)
+
+
+def _check_torch_free(args, given):
+    """Every check of the named artifacts that needs no torch, before torch is imported: the
+    model's config and calibration, the cost, the route set, the regime settings of the model's
+    horizon and the cost against the model. What is left for the loaders is the weights."""
+    from types import SimpleNamespace
+
+    pred = None
+    if "model" in given and os.path.isfile(os.path.join(given["model"], "config.json")):
+        from particlepred.learning.calibration import Calibration
+        from particlepred.learning.config import read_config
+
+        cfg, cvae, kf, _, _ = read_config(os.path.join(given["model"], "config.json"))
+        Calibration.load(given["model"], cvae["n_future"])
+        pred = SimpleNamespace(n_future=cvae["n_future"], kf=kf, meta=cfg)
+    if "irl" in given and os.path.isfile(given["irl"]):
+        from particlepred.planning.costmodel import CostModel
+
+        cost = CostModel.load(given["irl"])
+        if pred is not None:
+            check_horizons(cost, pred, args)
+    if "routes" in given and os.path.isfile(given["routes"]):
+        from particlepred.geometry.routeset import RouteSet
+
+        RouteSet.load(given["routes"])
+    if pred is not None:
+        from particlepred.smc.regime import pretrained_settings
+
+        pretrained_settings(pred.n_future)
 
 
 def _output_file(path, flag):
