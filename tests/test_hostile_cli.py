@@ -257,6 +257,7 @@ _cfg_set, _cfg_del = _setter(_cfg), _deleter(_cfg)
 
 
 CONFIG_CASES = {
+    "top-level-unknown-key": _cfg_set(["bogus"], 1),
     "not-json": _cfg(lambda p: p.write_text("{ not json")),
     "empty": _cfg(lambda p: p.write_text("")),
     "binary": _cfg(lambda p: p.write_bytes(b"\xff\xfe\x00garbage")),
@@ -412,6 +413,7 @@ _cost_set, _cost_del = _setter(_cost), _deleter(_cost)
 
 
 COST_CASES = {
+    "top-level-unknown-key": _cost_set(["bogus"], 1),
     "not-json": _cost(lambda p: p.write_text("theta = 1")),
     "empty": _cost(lambda p: p.write_text("")),
     "a-list": _cost(lambda p: p.write_text("[{}]")),

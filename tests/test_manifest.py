@@ -95,3 +95,16 @@ def test_the_cli_refuses_an_edited_copy_before_any_heavy_import_and_warns_in_one
     err = r.stderr.strip().splitlines()
     assert r.returncode == 0, r.stderr
     assert len(err) == 1 and err[0].startswith("particlepred evaluate: warning:") and "config.json" in err[0]
+
+
+def test_a_saver_refuses_a_field_its_loader_would_refuse(tmp_path):
+    """Unknown fields are refused at load; so a saver refuses them before writing."""
+    cost = CostModel.load(models_dir() / "irl-ft" / "cost.json")
+    cost.meta["note"] = "x"
+    with pytest.raises(ValueError, match="unknown field 'note'"):
+        cost.save(tmp_path / "cost.json")
+    pred = CVAEPredictor.load(models_dir() / "cvae-ft-1s")
+    pred.meta["note"] = "x"
+    with pytest.raises(DataError, match="unknown field 'note'"):
+        pred.save(tmp_path / "m")
+    assert not list(tmp_path.iterdir())  # nothing written

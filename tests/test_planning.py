@@ -518,7 +518,7 @@ def test_speed_limit_is_the_85th_percentile_of_pred_speeds(embedded):
 # -- the cost file ---------------------------------------------------------------------------------
 
 def test_cost_file_round_trip(tmp_path):
-    cm = model(THETA * 1.3, np.array([0.5, 2.0, 1.0, 3.0, 0.25, 1.5]), meta={"heldout_loglik": -3.5, "note": "x"})
+    cm = model(THETA * 1.3, np.array([0.5, 2.0, 1.0, 3.0, 0.25, 1.5]), meta={"heldout_loglik": -3.5, "command": "x"})
     path = tmp_path / "cost.json"
     cm.save(path)
     back = CostModel.load(path)

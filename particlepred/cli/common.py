@@ -81,28 +81,85 @@ def _check_torch_free(args, given):
     horizon and the cost against the model. What is left for the loaders is the weights."""
     from types import SimpleNamespace
 
+    _check_arguments(args)
     pred = None
-    if "model" in given and os.path.isfile(os.path.join(given["model"], "config.json")):
+    if "model" in given:
+        from particlepred._integrity import verify_sha256
+        from particlepred.errors import DataError
         from particlepred.learning.calibration import Calibration
-        from particlepred.learning.config import read_config
+        from particlepred.learning.config import check_weights, read_config
 
-        cfg, cvae, kf, _, _ = read_config(os.path.join(given["model"], "config.json"))
+        if not os.path.isdir(given["model"]):
+            raise ParticlepredError(f"{given['model']}: no such model")
+        cpath, wpath = os.path.join(given["model"], "config.json"), os.path.join(given["model"], "weights.pt")
+        for p in (cpath, wpath):
+            if not os.path.exists(p):
+                raise DataError(f"{p}: model file not found")
+        cfg, cvae, kf, n_levels, digest = read_config(cpath)
+        if digest is not None:
+            verify_sha256(wpath, digest, cpath)
+        check_weights(wpath, cpath, cvae, n_levels)
         Calibration.load(given["model"], cvae["n_future"])
         pred = SimpleNamespace(n_future=cvae["n_future"], kf=kf, meta=cfg)
-    if "irl" in given and os.path.isfile(given["irl"]):
-        from particlepred.planning.costmodel import CostModel
+        horizon = getattr(args, "horizon", None)
+        if horizon is not None and int(round(horizon / 0.2)) != pred.n_future:
+            raise ParticlepredError(f"{given['model']}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s "
+                                    f"(pass --horizon {pred.n_future * 0.2:g})")
+    for flag in ("irl", "interaction_from"):
+        path = given.get(flag) or (getattr(args, flag, None) if flag == "interaction_from" else None)
+        if path:
+            from particlepred.planning.costmodel import CostModel
 
-        cost = CostModel.load(given["irl"])
-        if pred is not None:
-            check_horizons(cost, pred, args)
-    if "routes" in given and os.path.isfile(given["routes"]):
-        from particlepred.geometry.routeset import RouteSet
+            cost = CostModel.load(path)
+            if pred is not None and flag == "irl":
+                check_horizons(cost, pred, args)
+    rs = None
+    if "routes" in given and getattr(args, "scenario", None):
+        rs = _load_routes(args)  # the commands' own loader: its messages, its scenario check
+    if getattr(args, "entrance", None) is not None:
+        _check_entrance(rs or _load_routes(args), args.entrance)
+    if getattr(args, "data_dir", None) and isinstance(getattr(args, "files", None), str):
+        from particlepred.io import scenario_paths, select_files
 
-        RouteSet.load(given["routes"])
+        track_dir = scenario_paths(args.data_dir, args.scenario)[1]
+        files = select_files(track_dir, args.files)  # a bad span or a missing file
+        if isinstance(getattr(args, "val_files", None), str):
+            select_files(track_dir, args.val_files)
+        if args.command == "fit-irl" and len(files) < 2:
+            raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
     if pred is not None:
         from particlepred.smc.regime import pretrained_settings
 
         pretrained_settings(pred.n_future)
+
+
+def parse_pair(text):
+    """``--pair EGO,PRED`` -> (ego, pred) ints; one line otherwise."""
+    try:
+        pair = tuple(int(v) for v in text.split(","))
+        if len(pair) != 2:
+            raise ValueError
+    except ValueError:
+        raise ParticlepredError(f"--pair {text!r}: expected EGO,PRED track ids") from None
+    return pair
+
+
+def _check_arguments(args):
+    """Argument combinations each command refuses, checked before any import or load."""
+    if getattr(args, "pair", None):
+        parse_pair(args.pair)
+    if getattr(args, "stride", None) and getattr(args, "ego", "recorded") != "recorded":
+        raise ParticlepredError("--stride selects recorded windows: add --ego recorded")
+    if getattr(args, "filter", False) and not getattr(args, "irl", None):
+        raise ParticlepredError("--filter needs the IRL cost: add --irl")
+    if getattr(args, "card", False) and getattr(args, "tracker_noise", None):
+        raise ParticlepredError("--card records the model's clean-track metrics: drop --tracker-noise")
+    if getattr(args, "features", None):
+        from particlepred.planning.features import ALL_FEATURES
+
+        bad = [k.strip() for k in args.features.split(",") if k.strip() not in ALL_FEATURES]
+        if bad or not args.features.strip():
+            raise ParticlepredError(f"--features: unknown {bad}; choose from {', '.join(ALL_FEATURES)}")
 
 
 def _output_file(path, flag):

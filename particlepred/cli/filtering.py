@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, write_json
+from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, parse_pair, write_json
 from particlepred.errors import ParticlepredError
 
 
@@ -68,13 +68,7 @@ def cmd_stream(args):
     scenes = _scenes_for(files, rs, pred.n_future)
     if scenes.n_windows == 0:
         raise ParticlepredError(f"{files[0]}: no interacting pairs to stream")
-    pair = None
-    if args.pair:
-        try:
-            pair = tuple(int(v) for v in args.pair.split(","))
-            assert len(pair) == 2
-        except (ValueError, AssertionError):
-            raise ParticlepredError(f"--pair {args.pair!r}: expected EGO,PRED track ids") from None
+    pair = parse_pair(args.pair) if args.pair else None
     out, posts = _stream_pair(scenes, rs, pred, cost, pair, args.n_particles, args.seed, forgetting=args.forgetting,
                               rho0=args.rho0, switch_rate=args.switch_rate, concentration=args.concentration,
                               follows=args.pred_follows,

@@ -8,7 +8,13 @@ milliseconds, before it imports torch (:func:`particlepred.cli.common.check_arti
 
 from __future__ import annotations
 
+import collections
+import io
 import json
+import pickle
+import zipfile
+
+import numpy as np
 
 from particlepred._integrity import KF_SCHEMA, checked_digest, checked_fields, is_int, is_number, number_list, str_list
 from particlepred.errors import DataError
@@ -54,6 +60,19 @@ def _checked_noise_prior(obj, where, step=STEP_S):
     return len(levels)
 
 
+# every top-level field a config may hold: the architecture, the priors and the training record
+CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "horizon_s", "n_train_windows",
+                         "n_val_windows", "exclude_entrance", "tracker_noise_m", *META_TYPES})
+
+
+def check_meta_keys(meta, where):
+    """Refuse a training-record key a config cannot hold (DataError, one line): a saver checks
+    it before writing, the loader on reading."""
+    unknown = sorted(set(meta) - CONFIG_KEYS)
+    if unknown:
+        raise DataError(f"{where}: unknown field {unknown[0]!r} (a model config holds {', '.join(sorted(CONFIG_KEYS))})")
+
+
 def _checked_meta(cfg, n_future, cpath, step=STEP_S):
     """The training record: each known key of its type, the horizon that of ``n_future``."""
     for key, kind in META_TYPES.items():
@@ -90,6 +109,7 @@ def read_config(cpath):
         for key in ("cvae", "kf"):
             if key not in cfg:
                 raise DataError(f"{cpath}: missing field {key!r}")
+        check_meta_keys(cfg, cpath)
         cvae = _checked_fields(cfg["cvae"], CVAE_SCHEMA, f"{cpath}: cvae")
         if not (isinstance(cfg["kf"], list) and len(cfg["kf"]) == 2):
             raise DataError(f"{cpath}: kf must list two filters (pred, ego)")
@@ -106,3 +126,109 @@ def read_config(cpath):
     except Exception as exc:
         raise DataError(f"{cpath}: corrupt model config ({type(exc).__name__}: {exc})") from None
     return cfg, cvae, kf, n_levels, digest
+
+
+# -- the weights, read without torch -----------------------------------------------------------
+# torch.save writes a zip: a pickle of the state dict whose tensors refer to raw little-endian
+# storages stored beside it. Reading both with zipfile, pickle and numpy lets the CLI check a
+# weights file (its entries, dtypes, shapes against the config, finiteness) before importing
+# torch; CVAEPredictor.load then repeats the checks with torch itself.
+
+_DTYPES = {"FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
+           "BFloat16Storage": None, "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16,
+           "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_}
+
+
+class _Storage:
+    def __init__(self, name):
+        self.name = name
+
+
+def _rebuild(storage, offset, size, stride, *_):
+    return ("tensor", storage, int(offset), tuple(size), tuple(stride))
+
+
+class _Unpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if module == "torch._utils" and name == "_rebuild_tensor_v2":
+            return _rebuild
+        if module == "torch" and name in _DTYPES:
+            return _Storage(name)
+        if module == "collections" and name == "OrderedDict":
+            return collections.OrderedDict
+        raise pickle.UnpicklingError(f"{module}.{name} is not part of a state dict")
+
+    def persistent_load(self, pid):
+        if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage" and isinstance(pid[1], _Storage)):
+            raise pickle.UnpicklingError("not a tensor storage")
+        return pid[1].name, str(pid[2])
+
+
+def expected_shapes(cvae):
+    """The state dict's entry shapes of :class:`~particlepred.learning.cvae.CVAE` for the
+    ``cvae`` fields of a config (mirrors its layers; ``tests/test_learning.py`` checks that
+    the two agree)."""
+    n_y = 2 * cvae["n_future"] * 2
+
+    def mlp(name, sizes, dropout=0.0):
+        step = 2 + (1 if dropout else 0)  # Linear, GELU[, Dropout] between layers
+        out = {}
+        for i in range(len(sizes) - 1):
+            out[f"{name}.{i * step}.weight"] = (sizes[i + 1], sizes[i])
+            out[f"{name}.{i * step}.bias"] = (sizes[i + 1],)
+        return out
+
+    h, z = cvae["hidden"], cvae["z_dim"]
+    cond_in = cvae["n_x"] + (cvae["surr_hidden"] if cvae["use_surr"] else 0)
+    return {**mlp("surr_net", [cvae["n_surr_feat"], cvae["surr_hidden"], cvae["surr_hidden"]]),
+            **mlp("cond", [cond_in, h, h], cvae["dropout"]),
+            **mlp("posterior", [h + n_y, h, 2 * z]),
+            **mlp("decoder", [h + z, h, h, n_y], cvae["dropout"])}
+
+
+def check_weights(wpath, cpath, cvae, n_levels):
+    """``weights.pt`` against its config, without torch: the same checks and the same one-line
+    messages as :meth:`~particlepred.learning.predictor.CVAEPredictor.load`."""
+    try:
+        with zipfile.ZipFile(wpath) as zf:
+            names = zf.namelist()
+            pkl = next((n for n in names if n.endswith("/data.pkl")), None)
+            if pkl is None:
+                raise ValueError("no data.pkl")
+            root = pkl[: -len("data.pkl")]
+            state = _Unpickler(io.BytesIO(zf.read(pkl))).load()
+            if not isinstance(state, dict):
+                raise DataError(f"{wpath}: corrupt model weights (not a dict of tensors)")
+            arrays = {}
+            for k, v in state.items():
+                if not (isinstance(v, tuple) and v[:1] == ("tensor",)):
+                    raise DataError(f"{wpath}: {k!r} is not a floating-point tensor")
+                (kind, key), offset, size, stride = v[1], v[2], v[3], v[4]
+                dtype = _DTYPES[kind]
+                if dtype is None or not np.issubdtype(dtype, np.floating):
+                    raise DataError(f"{wpath}: {k!r} is not a floating-point tensor")
+                buf = np.frombuffer(zf.read(f"{root}data/{key}"), dtype=np.dtype(dtype).newbyteorder("<"))
+                item = buf.itemsize
+                arrays[k] = np.lib.stride_tricks.as_strided(buf[offset:], size, tuple(s * item for s in stride)) \
+                    if size else buf[offset:offset + 1].reshape(())
+    except DataError:
+        raise
+    except Exception as exc:
+        raise DataError(f"{wpath}: corrupt model weights ({type(exc).__name__})") from None
+    want = expected_shapes(cvae)
+    got = {k[6:]: a.shape for k, a in arrays.items() if k.startswith("model.")}
+    if got != want or any(k not in arrays for k in ("x_mean", "x_std", "y_std")):
+        diff = sorted(set(want) ^ set(got)) or sorted(k for k in want if want[k] != got.get(k)) or ["x_mean/x_std/y_std"]
+        raise DataError(f"{wpath}: weights do not match {cpath} ({diff[0]})")
+    extra = sorted(k for k in arrays if not k.startswith("model.") and k not in ("x_mean", "x_std", "y_std"))
+    if extra:
+        raise DataError(f"{wpath}: unknown entry {extra[0]!r}")
+    bad = [k for k, a in arrays.items() if not np.isfinite(a).all()]
+    if bad:
+        raise DataError(f"{wpath}: non-finite values in {bad[0]}")
+    x_mean, x_std, y_std = arrays["x_mean"], arrays["x_std"], arrays["y_std"]
+    if not ((x_std > 0).all() and (y_std > 0).all()):
+        raise DataError(f"{wpath}: the normalisation scales must be > 0")
+    if x_mean.shape != (cvae["n_x"],) or x_std.shape != (cvae["n_x"],) or y_std.shape[-3:] != (2, cvae["n_future"], 2) or \
+            y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
+        raise DataError(f"{wpath}: normalisation does not match {cpath}")

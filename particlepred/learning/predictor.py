@@ -21,7 +21,7 @@ from particlepred._atomic import atomic_path
 from particlepred._integrity import sha256_file, verify_sha256
 from particlepred.errors import DataError
 from particlepred.learning.calibration import Calibration
-from particlepred.learning.config import DIGEST_KEY, FORMAT, read_config
+from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, read_config
 from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.features import ROLES, NoisePrior, build_batch
 
@@ -131,6 +131,7 @@ class CVAEPredictor:
     def save(self, folder):
         """Write ``weights.pt`` and ``config.json`` (and ``calibration.json`` where the model has
         one) atomically into ``folder``."""
+        check_meta_keys(self.meta, f"{folder}: the model's meta")  # before writing anything
         os.makedirs(folder, exist_ok=True)
         state = {f"model.{k}": v for k, v in self.model.state_dict().items()}
         state.update(x_mean=torch.tensor(self.x_mean), x_std=torch.tensor(self.x_std), y_std=torch.tensor(self.y_std))

@@ -23,6 +23,12 @@ from particlepred.planning.features import check_names
 FORMAT = "particlepred-irl-2"
 
 
+# the fit's record beside θ (fit_irl's meta and what fit-irl adds): a cost file holds no other field
+META_KEYS = frozenset({"train_loglik_controls", "heldout_loglik", "heldout_loglik_handset", "heldout_loglik_shuffled",
+                       "loglik_of", "theta_shuffled", "interaction_fixed_from", "collision_weight_fixed",
+                       "n_train_demos", "n_heldout_demos", "scenario", "train_files", "heldout_files", "command"})
+
+
 class CostModel:
     """θ by feature, the feature scales (each Σ_t φ's training mean, so θ = 1 is a neutral
     hand-set reference) and the problem settings.
@@ -79,6 +85,9 @@ class CostModel:
                         n_future=kw.pop("n_future", self.n_steps), **kw)
 
     def save(self, path):
+        unknown = sorted(set(self.meta) - META_KEYS)
+        if unknown:  # refused before writing: the file could not be loaded back
+            raise ValueError(f"{path}: the cost's meta has an unknown field {unknown[0]!r} (known: {', '.join(sorted(META_KEYS))})")
         obj = {
             "format": FORMAT,
             "features": list(self.names),
@@ -145,6 +154,9 @@ class CostModel:
                 raise ValueError(f"scenario must be a string, got {obj['scenario']!r}")
             meta = {k: v for k, v in obj.items()
                     if k not in ("format", "features", "theta", "scales", "n_steps", "dt", "nominal", "v_des", "kf")}
+            unknown = sorted(set(meta) - META_KEYS)
+            if unknown:
+                raise ValueError(f"unknown field {unknown[0]!r}")
             return cls(names, theta, scales, n_steps, obj["nominal"], kf, obj["v_des"], obj["dt"], meta)
         except DataError as exc:  # a schema line names the field; add the file
             raise DataError(f"{path}: corrupt IRL cost file ({exc})") from None

@@ -24,8 +24,11 @@ MPC plans against the mean of the ego samples.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
+from collections.abc import Hashable, Iterable
+from typing import TYPE_CHECKING
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +41,17 @@ from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
 from particlepred.smc.status import Flag, UpdateReason, UpdateStatus
 from particlepred.smc.stream import TIME_TOL_S
+
+if TYPE_CHECKING:  # names for the annotations only: importing them here would cycle or cost
+    from numpy.typing import ArrayLike
+
+    from particlepred.adapters import Observation
+    from particlepred.geometry.routeset import RouteSet
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.costmodel import CostModel
+    from particlepred.scenes.dataset import SceneSet
+    from particlepred.scenes.history import PairHistory
+    from particlepred.smc.stream import ObservationBuffer
 
 
 @dataclass
@@ -141,10 +155,12 @@ class PredictionFilter:
     ((200, 5, 2), True, True)
     """
 
-    def __init__(self, predictor, cost_model, routeset, n_particles=1000, ratio=None, resampler=systematic,
-                 seed=0, keep_tol_m=None, min_survivors=20, obs_sigma_m=None, temperature=1.0,
-                 weighting="mixture", rational="irl", bandwidth_m=None, null_sigma_m=None, rational_scale=None,
-                 concentration=None):
+    def __init__(self, predictor: CVAEPredictor, cost_model: CostModel, routeset: RouteSet, n_particles: int = 1000,
+                 ratio=None, resampler=systematic, seed: int = 0, keep_tol_m: float | None = None,
+                 min_survivors: int = 20, obs_sigma_m: float | None = None, temperature: float = 1.0,
+                 weighting: str = "mixture", rational: str = "irl", bandwidth_m: float | None = None,
+                 null_sigma_m: ArrayLike | None = None, rational_scale: ArrayLike | None = None,
+                 concentration: float | None = None) -> None:
         d = pretrained_settings(predictor.n_future, rational)
         keep_tol_m = d["keep_tol_m"] if keep_tol_m is None else keep_tol_m
         self.model = PairModel(predictor, cost_model, routeset, n_particles, keep_tol_m, min_survivors, weighting,
@@ -173,8 +189,10 @@ class PredictionFilter:
         self._restarting = False  # a gap restarted the stream; its first step since is a restart
 
     @classmethod
-    def from_pretrained(cls, scenario="DR_USA_Roundabout_FT", horizon=1.0, n_particles=1000, seed=0, model=None,
-                        cost=None, routes=None, allow_modified=None, **kw):
+    def from_pretrained(cls, scenario: str = "DR_USA_Roundabout_FT", horizon: float = 1.0, n_particles: int = 1000,
+                        seed: int = 0, model: str | os.PathLike | None = None, cost: str | os.PathLike | None = None,
+                        routes: str | os.PathLike | None = None, allow_modified: bool | None = None,
+                        **kw) -> PredictionFilter:
         """A filter with the shipped artifacts of a scenario and horizon: the route set
         (``models/refpaths/<scenario>.npz``), the default CVAE (``models/cvae-ft-1s`` or
         ``-3s``: noise-aware and calibrated) and the IRL cost (``models/irl-ft`` or ``irl-ft-3s``).
@@ -236,7 +254,7 @@ class PredictionFilter:
         gen.set_state(state.pop("torch_generator"))
         self.__dict__.update(state, torch_generator=gen)
 
-    def state_dict(self):
+    def state_dict(self) -> dict:
         """The stream's state as plain values: a flat dict of numpy arrays and JSON values.
 
         Everything that carries over from one step to the next: the pair, the observation
@@ -270,7 +288,7 @@ class PredictionFilter:
 
         return state_dict(self)
 
-    def load_state_dict(self, state):
+    def load_state_dict(self, state: dict) -> PredictionFilter:
         """Restore a :meth:`state_dict` (its arrays may come back as lists, from JSON, or as
         0-d arrays, from ``numpy.load``).
 
@@ -298,13 +316,13 @@ class PredictionFilter:
         apply_state(self, read_state(self, state))
         return self
 
-    def reseed(self, seed):
+    def reseed(self, seed: int) -> None:
         """Restart the filter's numpy and torch generators from ``seed`` (common random numbers)."""
         self.rng = np.random.default_rng(seed)
         self.torch_generator.manual_seed(seed)
 
     # -- filterpy-style verbs -----------------------------------------------------------------
-    def track(self, ego_id, pred_id, buffer=None):
+    def track(self, ego_id: Hashable, pred_id: Hashable, buffer: ObservationBuffer | None = None) -> PredictionFilter:
         """Choose the pair that :meth:`update` predicts (and optionally a shared buffer)."""
         from particlepred.smc.stream import ObservationBuffer
 
@@ -315,14 +333,14 @@ class PredictionFilter:
         self.reset()
         return self
 
-    def reset(self):
+    def reset(self) -> None:
         """Forget the stream: the previous optimum and samples, the warm start, the last
         result, and the ρ posterior (back to its prior). :meth:`track` calls it."""
         self._previous, self._last_u, self._stepped, self.last = None, None, None, None
         self.status, self._restarting = None, False
         self.ratio.reset()
 
-    def update(self, z, ego_plan=None):
+    def update(self, z: Observation | Iterable[Observation], ego_plan: ArrayLike | None = None) -> StepResult | None:
         """filterpy's ``update(z)``: take this time's observations and step.
 
         Observations come at any rate and timing (10 Hz, 30 Hz, jittered, with drops): the
@@ -476,7 +494,7 @@ class PredictionFilter:
         self._stepped = T  # only once the step ran: a refused plan leaves the stream where it was
         return res
 
-    def predict(self, ego_plan=None):
+    def predict(self, ego_plan: ArrayLike | None = None) -> StepResult | None:
         """filterpy's ``predict()``: the particle set for the horizon after the pair's newest
         observed time, as a :class:`StepResult` (``t`` the time it is for), or None before the
         first step.
@@ -514,7 +532,8 @@ class PredictionFilter:
             res.log_evidence = self.last.log_evidence
         return res
 
-    def step_history(self, history, ego_plan=None, obs_cov=None):
+    def step_history(self, history: PairHistory, ego_plan: ArrayLike | None = None,
+                     obs_cov: ArrayLike | None = None) -> StepResult:
         """:meth:`step` on a :class:`~particlepred.scenes.history.PairHistory`: the pair's last
         second from any source (a user's own tracker), without a scene set.
 
@@ -532,7 +551,8 @@ class PredictionFilter:
         """
         return self.step(history.to_scenes(), 0, ego_plan, obs_cov)
 
-    def step(self, scenes, w, ego_plan=None, obs_cov=None):
+    def step(self, scenes: SceneSet, w: int, ego_plan: ArrayLike | None = None,
+             obs_cov: ArrayLike | None = None) -> StepResult:
         """Run one step at window ``w`` of ``scenes``; ``ego_plan`` (F, 2) or None.
 
         ``obs_cov`` (2, 2), the pred's position covariance from its tracker, is added when the
