@@ -284,3 +284,39 @@ def test_non_finite_or_zero_scaled_weights_are_refused(tiny, tmp_path):
     rehash(folder)
     with pytest.raises(DataError, match="scales must be > 0"):
         CVAEPredictor.load(folder)
+
+
+@pytest.mark.parametrize("dropout, use_surr", [(0.0, False), (0.1, False), (0.1, True)])
+def test_the_torch_free_weight_shapes_mirror_the_cvae(dropout, use_surr):
+    """learning/config.py lets the CLI check a weights file before torch is imported; its shapes
+    must be the network's own."""
+    from particlepred.learning.config import expected_shapes
+    from particlepred.learning.cvae import CVAE, CVAEConfig
+
+    cfg = CVAEConfig(n_x=20, n_future=5, hidden=16, surr_hidden=8, z_dim=4, dropout=dropout, use_surr=use_surr)
+    assert expected_shapes(cfg.as_dict()) == {k: tuple(v.shape) for k, v in CVAE(cfg).state_dict().items()}
+
+
+def test_the_torch_free_weights_check_refuses_what_the_loader_refuses(tiny, tmp_path):
+    from particlepred.learning.config import check_weights, read_config
+
+    pred, _ = tiny
+    folder = tmp_path / "m"
+    pred.save(folder)
+    hand_made(folder)
+    _, cvae, _, n_levels, _ = read_config(folder / "config.json")
+    check_weights(folder / "weights.pt", folder / "config.json", cvae, n_levels)  # a good one passes
+    state = torch.load(folder / "weights.pt", weights_only=True)
+    for change, match in ((lambda s: s.update(x_std=s["x_std"] * 0), "scales must be > 0"),
+                          (lambda s: s.update(x_mean=s["x_mean"] * float("nan")), "non-finite"),
+                          (lambda s: s.update(note=torch.zeros(2)), "unknown entry"),
+                          (lambda s: s.update(x_std=s["x_std"].long()), "not a floating-point tensor"),
+                          (lambda s: s.pop(next(k for k in s if k.startswith("model."))), "do not match")):
+        bad = dict(state)
+        change(bad)
+        torch.save(bad, folder / "weights.pt")
+        rehash(folder)
+        for check in (lambda: check_weights(folder / "weights.pt", folder / "config.json", cvae, n_levels),
+                      lambda: CVAEPredictor.load(folder)):
+            with pytest.raises(DataError, match=match):
+                check()

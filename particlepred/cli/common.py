@@ -105,8 +105,21 @@ def _check_torch_free(args, given):
         if horizon is not None and int(round(horizon / 0.2)) != pred.n_future:
             raise ParticlepredError(f"{given['model']}: the model predicts {pred.n_future * 0.2:g} s, not {horizon:g} s "
                                     f"(pass --horizon {pred.n_future * 0.2:g})")
+    elif hasattr(args, "model") and "irl" in given:
+        # the command's default model (the shipped one of its horizon), against the named cost
+        from particlepred.learning.config import read_config
+        from particlepred.resources import models_dir
+
+        default = models_dir() / f"cvae-ft-{getattr(args, 'horizon', None) or 1.0:g}s" / "config.json"
+        if default.exists():
+            cfg, cvae, kf, _, _ = read_config(default)
+            pred = SimpleNamespace(n_future=cvae["n_future"], kf=kf, meta=cfg)
     for flag in ("irl", "interaction_from"):
         path = given.get(flag) or (getattr(args, flag, None) if flag == "interaction_from" else None)
+        if not path and flag == "irl" and args.command in ("demo", "stream") and pred is not None:
+            from particlepred.resources import models_dir
+
+            path = str(models_dir() / "irl-ft" / "cost.json")  # their default cost
         if path:
             from particlepred.planning.costmodel import CostModel
 
@@ -127,6 +140,13 @@ def _check_torch_free(args, given):
             select_files(track_dir, args.val_files)
         if args.command == "fit-irl" and len(files) < 2:
             raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
+        if args.command == "stream" and getattr(args, "pair", None):  # the stream's recording must hold both
+            from particlepred.io import read_tracks
+
+            ego, pred_id = parse_pair(args.pair)
+            tracks = read_tracks(files[0]).tracks
+            if ego not in tracks or pred_id not in tracks:
+                raise ParticlepredError(f"no pair with ego {ego} and pred {pred_id}")
     if pred is not None:
         from particlepred.smc.regime import pretrained_settings
 
