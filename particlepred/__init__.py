@@ -20,9 +20,9 @@ imports the CLI.
 3. ``kinematics``: the KF baselines
 4. ``scenes``: pairs and windows
 5. ``resources``: the shipped data and models (above ``scenes``: ``embedded_scenes()`` builds a set)
-6. ``adapters``: the :class:`Observation` a stream carries, and the trackers' conversions
-7. ``learning``, ``planning``: the CVAE; the IRL cost and the MPC
-8. ``smc``: the filter
+6. ``learning``, ``planning``: the CVAE; the IRL cost and the MPC
+7. ``smc``: the filter, and the :class:`Observation` a stream carries
+8. ``adapters``: the trackers' conversions to and from observations and predictions
 9. ``evaluation``; 10. ``experiments``; 11. ``viz``; 12. ``cli``
 """
 
@@ -44,7 +44,7 @@ _LAZY = {
     "Recorder": "particlepred.smc.recorder",
     "PairHistory": "particlepred.scenes.history",
     "MultiPairFilter": "particlepred.smc.multipair",
-    "Observation": "particlepred.adapters",
+    "Observation": "particlepred.smc.observation",
     "CostModel": "particlepred.planning.costmodel",
     "CVAEPredictor": "particlepred.learning.predictor",
     "RouteSet": "particlepred.geometry.routeset",
@@ -60,9 +60,9 @@ LAYERS = (
     ("kinematics",),
     ("scenes",),
     ("resources",),
-    ("adapters",),
     ("learning", "planning"),
     ("smc",),
+    ("adapters",),
     ("evaluation",),
     ("experiments",),
     ("viz",),

@@ -1,6 +1,6 @@
 """What a road vehicle's observed state can plausibly be: beyond these a value is a fault.
 
-Shared by the observation type (:mod:`~particlepred.adapters.observation`, which refuses such
+Shared by the observation type (:mod:`~particlepred.smc.observation`, which refuses such
 values) and the stream buffer (:mod:`~particlepred.smc.stream`, which refuses jumps no car can
 make), so it lives below both.
 """

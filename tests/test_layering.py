@@ -125,8 +125,9 @@ def test_nothing_outside_the_cli_imports_it():
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("unit", ["cli", "viz", "experiments", "evaluation"])
+@pytest.mark.parametrize("unit", ["cli", "viz", "experiments", "evaluation", "adapters"])
 def test_the_top_layers_are_imported_only_from_above(unit):
-    """A spot check of the order itself: the applications sit above the filter."""
+    """A spot check of the order itself: the applications and the trackers' adapters sit above the
+    filter (DESIGN §2)."""
     layer = _layer_of()
     assert layer[unit] > layer["smc"] > layer["scenes"] > layer["geometry"] > layer["errors"]

@@ -7,7 +7,7 @@ every history of a scene set (ego, pred, surrounding vehicles) by the output of 
 constant-acceleration ``KalmanFilter`` run on the recorded positions plus Gaussian noise of a
 level drawn per window, velocities included; the futures, the training targets, stay as
 recorded. Each window records the tracker's reported position std (``ego_pos_std``,
-``pred_pos_std``), as an :class:`~particlepred.adapters.Observation`'s covariance would carry it.
+``pred_pos_std``), as an :class:`~particlepred.smc.observation.Observation`'s covariance would carry it.
 """
 
 from __future__ import annotations

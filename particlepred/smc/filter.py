@@ -1,6 +1,6 @@
 """Algorithm 1 as a sequential Monte Carlo filter over a scene window, or over a stream of
 observations through filterpy's verbs: :meth:`PredictionFilter.track` names the pair,
-``update(z)`` takes each time step's :class:`~particlepred.adapters.Observation` list,
+``update(z)`` takes each time step's :class:`~particlepred.smc.observation.Observation` list,
 ``predict()`` returns the last prediction.
 
 The filter is the algorithm; the pair model (:class:`~particlepred.smc.model.PairModel`) says
@@ -45,7 +45,7 @@ from particlepred.smc.stream import TIME_TOL_S
 if TYPE_CHECKING:  # names for the annotations only: importing them here would cycle or cost
     from numpy.typing import ArrayLike
 
-    from particlepred.adapters import Observation
+    from particlepred.smc.observation import Observation
     from particlepred.geometry.routeset import RouteSet
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.costmodel import CostModel

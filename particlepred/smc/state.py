@@ -310,7 +310,7 @@ def _buffer_state(buf):
 def _read_buffer(rd):
     from collections import deque
 
-    from particlepred.adapters import Observation
+    from particlepred.smc.observation import Observation
     from particlepred.smc.stream import DT, ObservationBuffer
 
     if not rd.number("buffer.present", bool):

@@ -1,4 +1,4 @@
-"""From a stream of :class:`~particlepred.adapters.Observation` to the filter's scene windows.
+"""From a stream of :class:`~particlepred.smc.observation.Observation` to the filter's scene windows.
 
 :class:`ObservationBuffer` keeps the recent raw observations of every track, at whatever rate
 and timing the tracker delivers them (10 Hz, 30 Hz, jittered, with drops), and builds the
