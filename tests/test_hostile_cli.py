@@ -794,20 +794,8 @@ COMBO_CASES = {
 
 
 # ----------------------------------------------------------------------------- manifests
-def _shipped_model_edit(fn):
-    def case(ws):
-        m = ws.model(manifest=True)
-        fn(m)
-        return EVAL(ws, m)
-    return case
-
-
-def _shipped_cost_edit(fn):
-    def case(ws):
-        c = ws.cost(manifest=True)
-        fn(c)
-        return STREAM_COST(ws, c)
-    return case
+_shipped_model_edit = _family(lambda ws: ws.model(manifest=True), EVAL)
+_shipped_cost_edit = _family(lambda ws: ws.cost(manifest=True), STREAM_COST)
 
 
 MANIFEST_CASES = {  # a copy of a shipped artifact, edited: refused by its SHA-256 before it is parsed

@@ -182,29 +182,18 @@ def _check_arguments(args):
             raise ParticlepredError(f"--features: unknown {bad}; choose from {', '.join(ALL_FEATURES)}")
 
 
-def _output_file(path, flag):
-    """Refuse, before any work, an output file the writer could not create."""
+def _output_path(path, flag, folder=False):
+    """Refuse, before any work, an output the writer could not create: an empty path, a file
+    where a folder goes (``folder``) or a folder where a file goes, or a missing parent folder."""
     if path is None:
         return
     if not str(path).strip():
         raise ParticlepredError(f"{flag}: empty path")
     real = os.path.realpath(path)
-    if os.path.isdir(real):
-        raise ParticlepredError(f"{flag} {path}: is a directory, not a file to write")
-    parent = os.path.dirname(real) or "."
-    if not os.path.isdir(parent):
-        raise ParticlepredError(f"{flag} {path}: folder {parent} does not exist")
-
-
-def _output_dir(path, flag):
-    """Refuse, before any work, an output folder that is a file or has no parent folder."""
-    if path is None:
-        return
-    if not str(path).strip():
-        raise ParticlepredError(f"{flag}: empty path")
-    real = os.path.realpath(path)
-    if os.path.exists(real) and not os.path.isdir(real):
+    if folder and os.path.exists(real) and not os.path.isdir(real):
         raise ParticlepredError(f"{flag} {path}: exists and is not a folder")
+    if not folder and os.path.isdir(real):
+        raise ParticlepredError(f"{flag} {path}: is a directory, not a file to write")
     parent = os.path.dirname(real) or "."
     if not os.path.isdir(parent):
         raise ParticlepredError(f"{flag} {path}: folder {parent} does not exist")
@@ -221,8 +210,7 @@ def check_outputs(args):
         if not hasattr(args, key):
             continue
         flag = "--" + key.replace("_", "-")
-        check = _output_dir if (args.command, key) in FOLDER_OUTPUTS else _output_file
-        check(getattr(args, key), flag)
+        _output_path(getattr(args, key), flag, folder=(args.command, key) in FOLDER_OUTPUTS)
     for key in ("model", "irl", "routes", "files", "val_files", "data_dir", "pair", "interaction_from", "features"):
         value = getattr(args, key, None)
         if isinstance(value, str) and not value.strip():

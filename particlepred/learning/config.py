@@ -215,6 +215,13 @@ def check_weights(wpath, cpath, cvae, n_levels):
         raise
     except Exception as exc:
         raise DataError(f"{wpath}: corrupt model weights ({type(exc).__name__})") from None
+    check_state(arrays, wpath, cpath, cvae, n_levels)
+
+
+def check_state(arrays, wpath, cpath, cvae, n_levels):
+    """A model's state (entry name -> numpy array) against its config: the entries, their shapes,
+    finiteness and the normalisation, each problem one DataError line naming ``wpath``. Both
+    the torch-free :func:`check_weights` and :meth:`CVAEPredictor.load` run it."""
     want = expected_shapes(cvae)
     got = {k[6:]: a.shape for k, a in arrays.items() if k.startswith("model.")}
     if got != want or any(k not in arrays for k in ("x_mean", "x_std", "y_std")):

@@ -21,7 +21,7 @@ from particlepred._atomic import atomic_path
 from particlepred._integrity import sha256_file, verify_sha256
 from particlepred.errors import DataError
 from particlepred.learning.calibration import Calibration
-from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, read_config
+from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, check_state, read_config
 from particlepred.learning.cvae import CVAE, CVAEConfig
 from particlepred.learning.features import ROLES, NoisePrior, build_batch
 
@@ -176,23 +176,9 @@ class CVAEPredictor:
         odd = [k for k, v in state.items() if not (isinstance(v, torch.Tensor) and v.is_floating_point())]
         if odd:
             raise DataError(f"{wpath}: {odd[0]!r} is not a floating-point tensor")
+        check_state({k: v.double().numpy() for k, v in state.items()}, wpath, cpath, cvae, n_levels)
         model = CVAE(config)
-        try:
-            model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})
-            x_mean, x_std, y_std = (state[k].double().numpy() for k in ("x_mean", "x_std", "y_std"))
-        except (RuntimeError, KeyError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise DataError(f"{wpath}: weights do not match {cpath} ({first})") from None
-        extra = sorted(k for k in state if not k.startswith("model.") and k not in ("x_mean", "x_std", "y_std"))
-        if extra:
-            raise DataError(f"{wpath}: unknown entry {extra[0]!r}")
-        bad = [k for k, v in state.items() if not torch.isfinite(v).all()]
-        if bad:
-            raise DataError(f"{wpath}: non-finite values in {bad[0]}")
-        if not ((x_std > 0).all() and (y_std > 0).all()):
-            raise DataError(f"{wpath}: the normalisation scales must be > 0")
-        if x_mean.shape != (config.n_x,) or x_std.shape != (config.n_x,) or y_std.shape[-3:] != (2, config.n_future, 2) or \
-                y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
-            raise DataError(f"{wpath}: normalisation does not match {cpath}")
+        model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})  # shapes checked above
+        x_mean, x_std, y_std = (state[k].double().numpy() for k in ("x_mean", "x_std", "y_std"))
         meta = {k: v for k, v in cfg.items() if k not in ("format", DIGEST_KEY, "cvae", "kf")}
         return cls(model, x_mean, x_std, y_std, kf, meta, Calibration.load(folder, config.n_future, allow_modified))
