@@ -40,7 +40,7 @@ from particlepred.smc.model import PairModel
 from particlepred.smc.regime import RegimePosterior, pretrained_settings
 from particlepred.smc.resampling import ess, normalized, systematic
 from particlepred.smc.status import Flag, UpdateReason, UpdateStatus
-from particlepred.smc.stream import TIME_TOL_S
+from particlepred.smc.stream import TIME_TOL_S, track_key
 
 if TYPE_CHECKING:  # names for the annotations only: importing them here would cycle or cost
     from numpy.typing import ArrayLike
@@ -85,17 +85,6 @@ class StepResult:
 #: The public name of what a step, ``update(z)`` and ``predict()`` return: the same class as
 #: :class:`StepResult` (an alias, so ``isinstance(res, Prediction)`` holds for every result).
 Prediction = StepResult
-
-
-def _track_key(tid):
-    """A track id as the buffer keys it: integers (numpy's too) as int, anything else hashable
-    (a tracker's string or UUID ids) as it is."""
-    import numbers
-
-    if isinstance(tid, numbers.Integral):
-        return int(tid)
-    hash(tid)  # a TypeError here names an id that cannot key a track
-    return tid
 
 
 class PredictionFilter:
@@ -326,7 +315,7 @@ class PredictionFilter:
         """Choose the pair that :meth:`update` predicts (and optionally a shared buffer)."""
         from particlepred.smc.stream import ObservationBuffer
 
-        self.pair = tuple(_track_key(i) for i in (ego_id, pred_id))
+        self.pair = tuple(track_key(i) for i in (ego_id, pred_id))
         self.buffer = ObservationBuffer(dt=self.dt) if buffer is None else buffer
         if abs(self.buffer.dt - self.dt) > 1e-9:
             raise ValueError(f"the buffer's grid steps {self.buffer.dt} s, the model {self.dt} s")

@@ -57,16 +57,16 @@ import torch
 
 from particlepred.errors import DataError
 from particlepred.scenes.dataset import SceneSet
-from particlepred.smc.filter import PredictionFilter, _track_key
+from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.status import Flag, UpdateReason
-from particlepred.smc.stream import ObservationBuffer
+from particlepred.smc.stream import ObservationBuffer, track_key
 
 
 def _id_entropy(tid):
     """A track id as a non-negative int for a SeedSequence: a non-negative int as itself,
     anything else (a string, a UUID, a negative int) as 2**32 + the CRC-32 of its repr (stable
     across runs and machines, unlike ``hash``)."""
-    tid = _track_key(tid)
+    tid = track_key(tid)
     if isinstance(tid, int) and tid >= 0:
         return tid
     return 2**32 + zlib.crc32(repr(tid).encode("utf-8"))
@@ -95,7 +95,7 @@ def _pair_key(pair):
         ego, pred = pair
     except (TypeError, ValueError):
         raise ValueError(f"a pair is (ego_id, pred_id), got {pair!r}") from None
-    key = (_track_key(ego), _track_key(pred))
+    key = (track_key(ego), track_key(pred))
     if key[0] == key[1]:
         raise ValueError(f"a pair needs two tracks, got ego = pred = {key[0]!r}")
     return key
@@ -143,7 +143,7 @@ class SceneBuffer(ObservationBuffer):
         return super().add(ob)
 
     def _at(self, track_id, times, partial=False):
-        key = (_track_key(track_id), np.asarray(times, dtype=np.float64).tobytes(), bool(partial))
+        key = (track_key(track_id), np.asarray(times, dtype=np.float64).tobytes(), bool(partial))
         if key not in self._memo:
             self._memo[key] = super()._at(track_id, times, partial)
         got = self._memo[key]
@@ -313,7 +313,7 @@ class MultiPairFilter:
                 fl = Flag(problem, UpdateReason.OBSERVATION_REJECTED, getattr(ob, "t", float("nan")), tid)
                 self.flags.append(fl)
                 try:
-                    mine = by_track.get(_track_key(tid), [])
+                    mine = by_track.get(track_key(tid), [])
                 except TypeError:  # an unhashable id names no pair
                     mine = []
                 for f in mine:

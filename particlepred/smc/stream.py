@@ -79,7 +79,7 @@ class ObservationBuffer:
             for tid in stale:
                 del self.tracks[tid]
         if problem is None:
-            buf = self.tracks.setdefault(_key(ob.track_id), deque())
+            buf = self.tracks.setdefault(track_key(ob.track_id), deque())
             jump = np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y) if buf else 0.0
             if buf and ob.t <= buf[-1].t:
                 problem = f"time {ob.t} is not after {buf[-1].t}"
@@ -96,14 +96,14 @@ class ObservationBuffer:
         return t - self.dt * np.arange(self.n_hist - 1, -1, -1)
 
     def last_time(self, track_id):
-        buf = self.tracks.get(_key(track_id))
+        buf = self.tracks.get(track_key(track_id))
         return buf[-1].t if buf else None
 
     def _at(self, track_id, times, partial=False):
         """The track interpolated at ``times``: (xy, v, psi, observations used), or None where a
         time is not covered (see the module docstring); with ``partial`` the uncovered times are
         NaN instead (None only for an unknown track)."""
-        obs = self.tracks.get(_key(track_id))
+        obs = self.tracks.get(track_key(track_id))
         if not obs:
             return None
         ts = np.fromiter((o.t for o in obs), np.float64, len(obs))
@@ -134,7 +134,7 @@ class ObservationBuffer:
 
     def covariance_at(self, track_id, t):
         """The covariance of the track's observation nearest ``t`` (None without one)."""
-        obs = self.tracks.get(_key(track_id))
+        obs = self.tracks.get(track_key(track_id))
         return min(obs, key=lambda o: abs(o.t - t)).covariance if obs else None
 
     def ready(self, track_id, t=None):
@@ -161,13 +161,13 @@ class ObservationBuffer:
         kw = {}
         for role, tid in (("ego", ego_id), ("pred", pred_id)):
             xy, v, psi, used = got[role]
-            last = self.tracks[_key(tid)][-1]
+            last = self.tracks[track_key(tid)][-1]
             kw.update({f"{role}_xy": xy, f"{role}_v": v, f"{role}_psi": psi,
                        f"{role}_dims": (last.length, last.width), f"{role}_pos_std": _pos_std(used)})
         now = {r: kw[f"{r}_xy"][-1] for r in ("ego", "pred")}
         near = []
         for tid, obs in self.tracks.items():
-            if tid in (_key(ego_id), _key(pred_id)) or obs[-1].t < t - MAX_GAP_S or obs[0].t > t + MAX_GAP_S:
+            if tid in (track_key(ego_id), track_key(pred_id)) or obs[-1].t < t - MAX_GAP_S or obs[0].t > t + MAX_GAP_S:
                 continue
             at = self._at(tid, times, partial=True)  # a neighbour's history as far back as it is covered
             if at is None or not np.isfinite(at[0][-1]).all():
@@ -189,11 +189,15 @@ class ObservationBuffer:
         return None if h is None else h.to_scenes(self.n_surr, meta=self.meta)
 
 
-def _key(tid):
-    """Integer ids (numpy's too) as int, so 7 and np.int64(7) are one track; others as they are."""
+def track_key(tid):
+    """A track id as the buffer keys it: integers (numpy's too) as int, so 7 and np.int64(7) are
+    one track; anything else hashable (a tracker's string or UUID ids) as it is."""
     import numbers
 
-    return int(tid) if isinstance(tid, numbers.Integral) else tid
+    if isinstance(tid, numbers.Integral):
+        return int(tid)
+    hash(tid)  # a TypeError here names an id that cannot key a track
+    return tid
 
 
 def _pos_std(obs):
