@@ -64,7 +64,7 @@ def _desired_speed(rule, s_hist, v_kf, dt):
 
 
 def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", ego_xy=None, windows=None,
-             routes=None, n_future=None):
+             routes=None, n_future=None, demos=True):
     """One :class:`PlanProblem` per window, and the recorded pred controls (W, F, 2).
 
     Parameters
@@ -83,6 +83,9 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
         posterior's choice at evaluation).
     n_future : int, optional
         Steps to plan (default: the future the scenes hold, or the plan's length).
+    demos : bool
+        Whether to compute the recorded controls (False: all NaN, for a caller that plans only,
+        as the filter does on every candidate route each step).
 
     Returns
     -------
@@ -100,7 +103,8 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
     x = kf_state(hist, a["pred_v"][idx, 0], kf)
     ext = kf_ca(hist, a["pred_v"][idx, 0], F, kf) if nominal == "kf" else None
     t = dt * np.arange(1, F + 1)
-    probs, demos = [], np.full((len(idx), F, 2), np.nan)
+    probs, out = [], np.full((len(idx), F, 2), np.nan)
+    shared = {}  # the footprints and the ego's circles depend on the window and the plan, not the route
     for k, w in enumerate(idx):
         path = routeset.paths[int(a["pred_route"][w] if routes is None else routes[k])]
         s0, d0 = (float(c[0]) for c in path.to_frenet(x[k, [0, 3]][None]))
@@ -114,14 +118,18 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
             s_nom = s0 + v0 * t + 0.5 * float(acc @ tan) * t**2
             d_nom = d0 + float(vel @ nor) * t
         s_hist = path.to_frenet(hist[k])[0]
-        r_sum = float(circle_radius(*a["pred_dims"][w]) + circle_radius(*a["ego_dims"][w]))
         plan = np.asarray(a["ego_xy"][w, H : H + F] if ego_xy is None else ego_xy[k], dtype=np.float64)
+        key = (int(w), plan.tobytes())
+        if key not in shared:
+            shared[key] = (float(circle_radius(*a["pred_dims"][w]) + circle_radius(*a["ego_dims"][w])),
+                           ego_circles(plan, a["ego_xy"][w, H - 1], a["ego_psi"][w, H - 1], a["ego_dims"][w, 0]))
+            shared[key][1].setflags(write=False)  # one array for every route's problem: never edited
+        r_sum, circles = shared[key]
         p = PlanProblem(path.xy, path.s, path.heading, s0, d0, v0, np.asarray(s_nom, dtype=np.float64),
                         np.asarray(d_nom, dtype=np.float64), _desired_speed(v_des, s_hist, v0, dt), plan, r_sum, dt,
-                        pred_offsets=a["pred_dims"][w, 0] / 3.0 * OFFSETS,
-                        ego_circles=ego_circles(plan, a["ego_xy"][w, H - 1], a["ego_psi"][w, H - 1], a["ego_dims"][w, 0]))
+                        pred_offsets=a["pred_dims"][w, 0] / 3.0 * OFFSETS, ego_circles=circles)
         probs.append(p)
-        if a["pred_xy"].shape[1] >= H + F:
+        if demos and a["pred_xy"].shape[1] >= H + F:
             fs, fd = path.to_frenet(a["pred_xy"][w, H : H + F])
-            demos[k] = controls_from_states(p, fs, fd)
-    return probs, demos
+            out[k] = controls_from_states(p, fs, fd)
+    return probs, out

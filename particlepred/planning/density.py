@@ -35,7 +35,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
 from particlepred.planning.cost import to_block
 from particlepred.planning.features import rollout_matrices
@@ -147,6 +146,15 @@ class RationalDensity:
         return gauss_logpdf(sd - self.mean_sd[t], S) + np.log(detj)
 
 
+def _logsumexp0(a):
+    """log Σ exp over axis 0 of a small array: scipy's logsumexp costs ~90 µs a call in
+    argument handling, this ~10 µs, and the filter scores every step with it."""
+    m = a.max(0)
+    m = np.where(np.isfinite(m), m, 0.0)  # all −inf stays −inf; +inf stays +inf
+    with np.errstate(divide="ignore"):
+        return np.log(np.exp(a - m).sum(0)) + m
+
+
 @dataclass
 class RationalMixture:
     """Σ_r p(r) · RationalDensity_r over the route posterior's candidate paths."""
@@ -157,21 +165,29 @@ class RationalMixture:
 
     def sample(self, n, rng):
         """n draws mixed over the routes: xy (n, F, 2), route index per draw (n,), clipped share."""
+        _, xy, which, clipped = self.sample_sd(n, rng)
+        return xy, which, clipped
+
+    def sample_sd(self, n, rng):
+        """:meth:`sample` with each draw's own (s, d) (n, F, 2) on its route's path first: a caller
+        that needs the frame coordinates of draws on one of these paths reads them here instead
+        of projecting the Cartesian points back (the same draws, the same random stream)."""
         counts = rng.multinomial(n, self.weights)
-        xy, which, clipped = [], [], 0.0
+        sd, xy, which, clipped = [], [], [], 0.0
         for k, (c, dens) in enumerate(zip(counts, self.densities)):
             if c:
-                _, pts, cl = dens.sample(int(c), rng)
+                sdk, pts, cl = dens.sample(int(c), rng)
+                sd.append(sdk)
                 xy.append(pts)
                 which.append(np.full(c, k))
                 clipped += cl * c
-        return np.concatenate(xy), np.concatenate(which), clipped / max(n, 1)
+        return np.concatenate(sd), np.concatenate(xy), np.concatenate(which), clipped / max(n, 1)
 
     def logpdf_xy(self, t, xy, obs_cov=None):
         """log Σ_r p(r) p_r(xy) at step ``t`` for points (K, 2) -> (K,)."""
         parts = [np.log(w) + d.logpdf_xy(t, xy, path, obs_cov)
                  for w, d, path in zip(self.weights, self.densities, self.paths) if w > 0]
-        return logsumexp(np.stack(parts), axis=0)
+        return _logsumexp0(np.stack(parts))
 
 
 def calibrate_scale(densities, truth_sd):

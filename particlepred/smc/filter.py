@@ -80,6 +80,7 @@ class StepResult:
     rational_share: float = 0.0  # share of rational draws in the resampled set
     rho_posterior: np.ndarray = None  # p(rho) on the regime posterior's grid (G,), a copy
     t: float = float("nan")  # the time the prediction is for (its last history point), from update/predict
+    from_rational: np.ndarray = None  # (N,) bool: which resampled particles are rational draws
 
 
 #: The public name of what a step, ``update(z)`` and ``predict()`` return: the same class as
@@ -599,7 +600,7 @@ class PredictionFilter:
         lap("mpc_and_density")
         share = float(self.ratio.share)
         n_opt = max(int(round(share * self.n)), 1) if share > 0 else 0
-        xy_r, which = m.draw_rational(rat, n_opt, self.rng)
+        xy_r, which, sd_r = m.draw_rational(rat, n_opt, self.rng, frame=True)
         lap("rational_draws")
         logw = m.log_weights(lrn, rat, xy_r, which, share)
         lap("weights")
@@ -608,8 +609,9 @@ class PredictionFilter:
         s0 = lrn.batch.s0[0, 0]
         n_k = len(lrn.keep)
         cand_xy = np.concatenate([lrn.pred_xy[lrn.keep], xy_r], 0)
-        cand_sd = np.concatenate([np.stack([lrn.s, lrn.d], -1), np.zeros((len(xy_r),) + lrn.s.shape[1:] + (2,))], 0)
-        r_used = np.unique(idx[idx >= n_k])  # only the resampled rational draws need the frame
+        cand_sd = np.concatenate([np.stack([lrn.s, lrn.d], -1), sd_r], 0)
+        r_used = np.unique(idx[idx >= n_k])  # of the rational draws, only the resampled ones need the frame
+        r_used = r_used[np.isnan(cand_sd[r_used, 0, 0])]  # made off the frame's path: project them
         if len(r_used):
             cand_sd[r_used] = np.stack(rat.path.to_frenet(cand_xy[r_used]), -1)
         cand_sd[..., 0] -= s0
@@ -634,7 +636,8 @@ class PredictionFilter:
             float(hits[idx].mean()), float(hits[:n_k].mean()),
             float(self.ratio.log_evidence) if updated else float("nan"), lrn.batch.route_probs[0, 0], self.ratio.mean,
             self.ratio.credible_interval(), float(self.ratio.r), updated, bool(opt is not None and opt.fallback),
-            float(self.ratio.p_rational_now), log_l, float(np.mean(idx >= n_k)), self.ratio.marginal.copy())
+            float(self.ratio.p_rational_now), log_l, float(np.mean(idx >= n_k)), self.ratio.marginal.copy(),
+            from_rational=idx >= n_k)
         if keep:
             self.last = res
         return res

@@ -225,7 +225,8 @@ class PairModel:
         if self.rational_kind == "null":  # the frame route's problem only: it prices the draws
             from particlepred.learning.features import kf_prior
 
-            (p,), _ = self.cost_model.problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route])
+            (p,), _ = self.cost_model.problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route],
+                                               demos=False)
             # the CVAE's own pred prior (with a noise prior, the KF of this history's level)
             mean = kf_prior(one.take(np.array([0])), 0, self.n_future, self.predictor.kf, self.predictor.noise_prior)[0][0]
             s, d = self.routeset.paths[route].to_frenet(mean[None])
@@ -235,7 +236,7 @@ class PairModel:
         if route not in routes:  # the frame's route always takes part (the CVAE's own frame)
             routes, w = np.append(routes, route), np.append(w, 0.0)
         probs, _ = self.cost_model.problems(one, self.routeset, ego_xy=np.repeat(plan[None], len(routes), 0),
-                                            windows=np.zeros(len(routes), int), routes=routes)
+                                            windows=np.zeros(len(routes), int), routes=routes, demos=False)
         dens, opt, p, safety, used = [], None, None, [], {}
         for r, prob, wr in zip(routes, probs, w):
             if r == route:
@@ -254,14 +255,23 @@ class PairModel:
         mix = RationalMixture(w[keep] / w[keep].sum(), dens, [self.routeset.paths[r] for r, k in zip(routes, keep) if k])
         return Rational(opt, p, mix, self.routeset.paths[route], np.array(safety), used)
 
-    def draw_rational(self, rat, n, rng):
-        """n rational particles: xy (n, F, 2) and, for the IRL mixture, the route index of each."""
+    def draw_rational(self, rat, n, rng, frame=False):
+        """n rational particles: xy (n, F, 2) and, for the IRL mixture, the route index of each.
+
+        With ``frame``, also their absolute (s, d) (n, F, 2) on the frame route's path
+        (``rat.path``), read from the draw where it was made on that path and NaN where it was
+        made on another route's path (or by the null, in x, y): a caller projects only those of
+        them it keeps (``rat.path.to_frenet``)."""
+        F = self.n_future
         if n == 0:
-            return np.zeros((0, self.n_future, 2)), np.zeros(0, int)
-        if isinstance(rat.density, NullDensity):
-            return rat.density.sample(n, rng), np.zeros(n, int)
-        xy, which, _ = rat.density.sample(n, rng)
-        return xy, which
+            xy, which, sd = np.zeros((0, F, 2)), np.zeros(0, int), np.zeros((0, F, 2))
+        elif isinstance(rat.density, NullDensity):
+            xy, which, sd = rat.density.sample(n, rng), np.zeros(n, int), np.full((n, F, 2), np.nan)
+        else:
+            sd, xy, which, _ = rat.density.sample_sd(n, rng)
+            own = np.array([path is rat.path for path in rat.density.paths])[which]
+            sd[~own] = np.nan
+        return (xy, which, sd) if frame else (xy, which)
 
     def _rational_costs(self, rat, xy_r, which, terms):
         out = np.zeros(len(xy_r))

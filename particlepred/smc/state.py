@@ -253,7 +253,7 @@ def _last_state(res):
         key = f"last.{fld.name}"
         if fld.name in _ARRAY_FIELDS or fld.name in _PAIR_FIELDS:
             out[key] = np.array(v, dtype=np.float64)
-        elif fld.name == "rho_posterior":
+        elif fld.name in ("rho_posterior", "from_rational"):
             if v is not None:
                 out[key] = np.array(v, dtype=np.float64)
         elif fld.name in _INT_FIELDS or fld.name in _BOOL_FIELDS:
@@ -277,6 +277,8 @@ def _read_last(rd):
             kw[fld.name] = tuple(float(x) for x in rd.array(key, np.float64, (2,)))
         elif fld.name == "rho_posterior":
             kw[fld.name] = rd.array(key, np.float64, (None,)) if key in rd.sd else None
+        elif fld.name == "from_rational":  # absent from a checkpoint made before the field
+            kw[fld.name] = rd.array(key, np.float64, (None,)).astype(bool) if key in rd.sd else None
         elif fld.name in _INT_FIELDS:
             kw[fld.name] = rd.number(key, int)
         elif fld.name in _BOOL_FIELDS:
