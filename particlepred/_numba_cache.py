@@ -1,10 +1,12 @@
 """Where numba keeps the compiled kernels when the install is read-only.
 
-The kernels are ``@njit(cache=True)``. numba stores them in the ``__pycache__`` beside the
-module, else in the user's cache folder (``~/.cache/numba``); where neither can be written (a
-read-only install run with a read-only ``HOME``: a container, a CI sandbox) it refuses to
-decorate the function at all (``RuntimeError: cannot cache function ... no locator
-available``), so the first Frenet conversion would fail. :func:`cache_for` is called by each
+The kernels are ``@njit(signature, cache=True)``: with an explicit signature numba compiles
+(or loads from its cache) as it decorates, when the kernel module is imported, so the cache
+folder has to be settled before the first decorator runs. numba stores them in the
+``__pycache__`` beside the module, else in the user's cache folder (``~/.cache/numba``);
+where neither can be written (a read-only install run with a read-only ``HOME``: a container,
+a CI sandbox) it refuses to decorate the function at all (``RuntimeError: cannot cache
+function ... no locator available``), so the first Frenet conversion would fail. :func:`cache_for` is called by each
 kernel module before its first ``@njit``: when ``NUMBA_CACHE_DIR`` is unset and numba would find
 no place of its own, it points ``numba.config.CACHE_DIR`` at a private per-user folder in the
 temp directory, and where even that is impossible it says to compile uncached.

@@ -1,4 +1,5 @@
-"""numba kernels behind :mod:`particlepred.geometry.frenet` and the DTW route posterior.
+"""numba kernels behind :mod:`particlepred.geometry.refpath`'s Frenet conversions and the DTW
+route posterior.
 
 Imported lazily (first conversion, first DTW) so that ``import particlepred`` never pays
 numba's start-up. ``cache=CACHE`` keeps the compiled code between processes (where no cache
@@ -16,26 +17,58 @@ a root for every point closer to the path than its radius of curvature (no gaps 
 vertex as with per-segment normals), and the inverse of x(s, d) is exact to the root
 tolerance: the Cartesian error of a round trip equals |f| at the root.
 Beyond the two ends the path continues as a straight line along its end headings.
+
+What keeps the first call cheap on a fresh install (numba compiles every kernel once per
+process until its cache is written, and that compilation was most of a cold start):
+
+- every kernel has one explicit signature, so it compiles once, when this module is
+  imported, and never again for another argument type. Arrays are C-contiguous float64 typed
+  read-only, which writable arrays convert to: before, a read-only path with writable points,
+  a read-only path with read-only points and the packed route set's writable arrays each
+  compiled the Frenet kernel again;
+- one Frenet kernel (:func:`_frenet_into`) serves a single path, a whole route set and the
+  DTW's candidates, and :func:`windowed_dtw_all` is Python around it and the DTW kernel (its
+  loop over ~10 candidates costs tens of microseconds a step; as a kernel of its own it took
+  most of a second to compile);
+- the kernels allocate nothing: the public functions allocate the outputs with numpy and
+  call a ``_..._into`` kernel, because every numpy allocation inside a kernel compiles an
+  ``np.empty`` per dimension. Likewise no ``np.searchsorted``, ``min``, ``max``, reductions
+  or whole-row assignments inside the kernels (each compiles a generic implementation, a row
+  assignment its shape-mismatch error message): the few lines that replace them give the
+  same values;
+- scalar maths is ``math``'s rather than numpy's (the same instructions and C library
+  calls, cheaper to type) and squares are products (numba computes ``x ** 2`` as ``x * x``).
+
+Each of these leaves the results bit-identical to the kernels before them.
 """
 
+import math
+
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from particlepred._numba_cache import cache_for
 
 # before the first @njit: on a read-only install numba would otherwise refuse cache=True
 CACHE = cache_for(__file__)
 
+_R1 = types.Array(types.float64, 1, "C", readonly=True)
+_R2 = types.Array(types.float64, 2, "C", readonly=True)
+_W1 = types.float64[::1]  # an output (or scratch) array the kernel writes
+_W2 = types.float64[:, ::1]
+_OFF = types.Array(types.int64, 1, "C", readonly=True)  # vertex indices delimiting paths
+_f8, _i8 = types.float64, types.int64
+
 COARSE = 8
 
 
-@njit(cache=CACHE)
+@njit((_f8,) * 10, cache=CACHE)
 def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
     """f(u) and f'(u) on one segment, u in [0, h] measured from its first vertex."""
     w = dth / h if h > 0.0 else 0.0
     a = th0 + w * u
-    tx = np.cos(a)
-    ty = np.sin(a)
+    tx = math.cos(a)
+    ty = math.sin(a)
     rx = x - (p0x + u * cx)
     ry = y - (p0y + u * cy)
     f = rx * tx + ry * ty
@@ -44,7 +77,7 @@ def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
     return f, fp
 
 
-@njit(cache=CACHE)
+@njit((_R2, _R1, _R1, _i8, _f8, _f8), cache=CACHE)
 def _root_on_segment(P, S, TH, i, x, y):
     """(found, s, d) for the foot point of (x, y) on segment i, if it has one."""
     h = S[i + 1] - S[i]
@@ -74,10 +107,10 @@ def _root_on_segment(P, S, TH, i, x, y):
     ang = TH[i] + dth * (u / h)
     px = P[i, 0] + u * cx
     py = P[i, 1] + u * cy
-    return True, S[i] + u, -(x - px) * np.sin(ang) + (y - py) * np.cos(ang)
+    return True, S[i] + u, -(x - px) * math.sin(ang) + (y - py) * math.cos(ang)
 
 
-@njit(cache=CACHE)
+@njit((_R2, _R1, _R1, _f8, _f8), cache=CACHE)
 def _project_one(P, S, TH, x, y):
     M = P.shape[0]
     # Coarse-to-fine nearest vertex. Every vertex has a coarse vertex within COARSE // 2
@@ -85,28 +118,35 @@ def _project_one(P, S, TH, x, y):
     # vertex no further than that arc length from the best coarse distance finds the true
     # nearest vertex, even where the path passes close to itself.
     step = COARSE if M > 4 * COARSE else 1
-    reach = 0.5 * (S[min(step, M - 1)] - S[0]) if step > 1 else 0.0
+    reach = 0.5 * (S[step if step < M - 1 else M - 1] - S[0]) if step > 1 else 0.0
     bc = 1e300
     for k in range(0, M, step):
-        dd = np.sqrt((P[k, 0] - x) ** 2 + (P[k, 1] - y) ** 2)
+        ex = P[k, 0] - x
+        ey = P[k, 1] - y
+        dd = math.sqrt(ex * ex + ey * ey)
         if dd < bc:
             bc = dd
     best = 0
     bd = 1e300
     for k in range(0, M, step):
-        dd = np.sqrt((P[k, 0] - x) ** 2 + (P[k, 1] - y) ** 2)
+        ex = P[k, 0] - x
+        ey = P[k, 1] - y
+        dd = math.sqrt(ex * ex + ey * ey)
         if dd > bc + 2.0 * reach + 1e-9:
             continue
-        for j in range(max(k - step, 0), min(k + step + 1, M)):
-            dj = (P[j, 0] - x) ** 2 + (P[j, 1] - y) ** 2
+        # (conditionals rather than min() and max(): the same integers, nothing to compile)
+        for j in range(k - step if k > step else 0, k + step + 1 if k + step + 1 < M else M):
+            ex = P[j, 0] - x
+            ey = P[j, 1] - y
+            dj = ex * ex + ey * ey
             if dj < bd:
                 bd = dj
                 best = j
     # The foot point lies on a segment next to the nearest vertex; widen the search for
     # sharp curves, and keep the root closest to the path where several exist.
     for width in (1, 3, 8):
-        lo = max(best - width, 0)
-        hi = min(best + width, M - 1)
+        lo = best - width if best > width else 0
+        hi = best + width if best + width < M - 1 else M - 1
         found = False
         bs = 0.0
         bdd = 1e300
@@ -122,52 +162,79 @@ def _project_one(P, S, TH, x, y):
             return bs, bsd
     # No root on the polyline: the point lies beyond an end; continue along the end heading.
     k = 0 if best < M - 1 - best else M - 1
-    tx = np.cos(TH[k])
-    ty = np.sin(TH[k])
+    tx = math.cos(TH[k])
+    ty = math.sin(TH[k])
     rx = x - P[k, 0]
     ry = y - P[k, 1]
     return S[k] + rx * tx + ry * ty, -rx * ty + ry * tx
 
 
-@njit(cache=CACHE)
+@njit((_R2, _R1, _R1, _OFF, _OFF, _R2, _W2, _W2), cache=CACHE)
+def _frenet_into(P, S, TH, lo, hi, xy, s, d):
+    """Write the s and d of the (K, 2) points ``xy`` on R paths into row r of ``s`` and ``d``
+    (R, K); path r is the vertices ``lo[r]:hi[r]`` of ``P``, ``S``, ``TH``.
+
+    One kernel for a single path (``lo = [0], hi = [M]``), for every path of a route set
+    packed end to end and for any subset of them: it compiles once, not once per use.
+    """
+    for r in range(lo.shape[0]):
+        a, b = lo[r], hi[r]
+        Pr, Sr, THr = P[a:b], S[a:b], TH[a:b]
+        for k in range(xy.shape[0]):
+            if math.isfinite(xy[k, 0]) and math.isfinite(xy[k, 1]):
+                s[r, k], d[r, k] = _project_one(Pr, Sr, THr, xy[k, 0], xy[k, 1])
+            else:
+                s[r, k] = np.nan
+                d[r, k] = np.nan
+
+
+_WHOLE = np.zeros(1, dtype=np.int64)  # lo of a single path
+_WHOLE.setflags(write=False)
+
+
 def to_frenet(P, S, TH, xy):
     """(K, 2) Cartesian points -> (K,) s and (K,) d on the path."""
-    K = xy.shape[0]
-    s = np.empty(K)
-    d = np.empty(K)
-    for k in range(K):
-        if np.isfinite(xy[k, 0]) and np.isfinite(xy[k, 1]):
-            s[k], d[k] = _project_one(P, S, TH, xy[k, 0], xy[k, 1])
+    s = np.empty((1, xy.shape[0]))
+    d = np.empty((1, xy.shape[0]))
+    _frenet_into(P, S, TH, _WHOLE, np.array([S.shape[0]], dtype=np.int64), xy, s, d)
+    return s[0], d[0]
+
+
+@njit((_R1, _f8), cache=CACHE)
+def _bisect_right(S, v):
+    """``np.searchsorted(S, v, side="right")`` for sorted ``S``, NaN ordered last."""
+    lo = 0
+    hi = S.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if S[mid] <= v or v != v:
+            lo = mid + 1
         else:
-            s[k] = np.nan
-            d[k] = np.nan
-    return s, d
+            hi = mid
+    return lo
 
 
-@njit(cache=CACHE)
-def to_cartesian(P, S, TH, s, d):
-    """(K,) s, d -> (K, 2) Cartesian points and (K,) path heading at s."""
+@njit((_R2, _R1, _R1, _R1, _R1, _W2, _W1), cache=CACHE)
+def _cartesian_into(P, S, TH, s, d, out, head):
     K = s.shape[0]
     M = P.shape[0]
-    out = np.empty((K, 2))
-    head = np.empty(K)
     for k in range(K):
         sk = s[k]
-        if not (np.isfinite(sk) and np.isfinite(d[k])):
+        if not (math.isfinite(sk) and math.isfinite(d[k])):
             out[k, 0] = np.nan
             out[k, 1] = np.nan
             head[k] = np.nan
             continue
         if sk <= S[0]:
             ang = TH[0]
-            px = P[0, 0] + (sk - S[0]) * np.cos(ang)
-            py = P[0, 1] + (sk - S[0]) * np.sin(ang)
+            px = P[0, 0] + (sk - S[0]) * math.cos(ang)
+            py = P[0, 1] + (sk - S[0]) * math.sin(ang)
         elif sk >= S[M - 1]:
             ang = TH[M - 1]
-            px = P[M - 1, 0] + (sk - S[M - 1]) * np.cos(ang)
-            py = P[M - 1, 1] + (sk - S[M - 1]) * np.sin(ang)
+            px = P[M - 1, 0] + (sk - S[M - 1]) * math.cos(ang)
+            py = P[M - 1, 1] + (sk - S[M - 1]) * math.sin(ang)
         else:
-            i = np.searchsorted(S, sk, side="right") - 1
+            i = _bisect_right(S, sk) - 1
             if i >= M - 1:
                 i = M - 2
             h = S[i + 1] - S[i]
@@ -175,34 +242,36 @@ def to_cartesian(P, S, TH, s, d):
             px = P[i, 0] + u * (P[i + 1, 0] - P[i, 0]) / h
             py = P[i, 1] + u * (P[i + 1, 1] - P[i, 1]) / h
             ang = TH[i] + (TH[i + 1] - TH[i]) * (u / h)
-        out[k, 0] = px - d[k] * np.sin(ang)
-        out[k, 1] = py + d[k] * np.cos(ang)
+        out[k, 0] = px - d[k] * math.sin(ang)
+        out[k, 1] = py + d[k] * math.cos(ang)
         head[k] = ang
+
+
+def to_cartesian(P, S, TH, s, d):
+    """(K,) s, d -> (K, 2) Cartesian points and (K,) path heading at s."""
+    out = np.empty((s.shape[0], 2))
+    head = np.empty(s.shape[0])
+    _cartesian_into(P, S, TH, s, d, out, head)
     return out, head
 
 
-@njit(cache=CACHE)
-def subsequence_dtw(q, r):
-    """Open-begin, open-end, asymmetric DTW of a query q (n, 2) against a reference r (m, 2).
-
-    Each query point (a history sample) is matched to one reference point (a path vertex),
-    the matched indices never decrease, and the reference may skip vertices. So the query
-    can align with any part of the reference, the cost does not depend on how densely the
-    path is sampled, and a vehicle driving the path backwards is penalised. Returns the
-    mean Euclidean distance along the best alignment.
-    """
+@njit((_R2, _R2, _W1, _W1), cache=CACHE)
+def _dtw_into(q, r, prev, cur):
+    """:func:`subsequence_dtw` with scratch rows ``prev`` and ``cur`` (at least m long)."""
     n = q.shape[0]
     m = r.shape[0]
-    prev = np.empty(m)
-    cur = np.empty(m)
     for j in range(m):
-        prev[j] = np.sqrt((q[0, 0] - r[j, 0]) ** 2 + (q[0, 1] - r[j, 1]) ** 2)
+        ex = q[0, 0] - r[j, 0]
+        ey = q[0, 1] - r[j, 1]
+        prev[j] = math.sqrt(ex * ex + ey * ey)
     for i in range(1, n):
         running = np.inf
         for j in range(m):
             if prev[j] < running:
                 running = prev[j]
-            cur[j] = np.sqrt((q[i, 0] - r[j, 0]) ** 2 + (q[i, 1] - r[j, 1]) ** 2) + running
+            ex = q[i, 0] - r[j, 0]
+            ey = q[i, 1] - r[j, 1]
+            cur[j] = math.sqrt(ex * ex + ey * ey) + running
         for j in range(m):
             prev[j] = cur[j]
     out = prev[0]
@@ -212,48 +281,58 @@ def subsequence_dtw(q, r):
     return out / n
 
 
-@njit(cache=CACHE)
+def subsequence_dtw(q, r):
+    """Open-begin, open-end, asymmetric DTW of a query q (n, 2) against a reference r (m, 2).
+
+    Each query point (a history sample) is matched to one reference point (a path vertex),
+    the matched indices never decrease, and the reference may skip vertices. So the query
+    can align with any part of the reference, the cost does not depend on how densely the
+    path is sampled, and a vehicle driving the path backwards is penalised. Returns the
+    mean Euclidean distance along the best alignment.
+    """
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    r = np.ascontiguousarray(r, dtype=np.float64)
+    return _dtw_into(q, r, np.empty(len(r)), np.empty(len(r)))
+
+
 def project_all(P, S, TH, off, xy):
     """(K, 2) points -> s and d (R, K) on each of R paths packed end to end (``off`` (R + 1,)
     delimits path r's vertices): one call instead of R, for the route posterior."""
-    R = off.shape[0] - 1
-    K = xy.shape[0]
-    s = np.empty((R, K))
-    d = np.empty((R, K))
-    for r in range(R):
-        a, b = off[r], off[r + 1]
-        sr, dr = to_frenet(P[a:b], S[a:b], TH[a:b], xy)
-        s[r] = sr
-        d[r] = dr
+    shape = (off.shape[0] - 1, xy.shape[0])
+    s = np.empty(shape)
+    d = np.empty(shape)
+    _frenet_into(P, S, TH, off[:-1], off[1:], xy, s, d)
     return s, d
 
 
-@njit(cache=CACHE)
 def windowed_dtw_all(P, S, TH, off, q, cand, margin):
     """DTW of the query q (n, 2) against each candidate path's vertices within ``margin`` of
     the query's arc-length span; inf elsewhere (as :func:`~particlepred.geometry.
-    route_posterior.dtw_distances`, which calls it)."""
-    R = off.shape[0] - 1
-    out = np.full(R, np.inf)
-    for r in range(R):
-        if not cand[r]:
-            continue
-        a, b = off[r], off[r + 1]
-        Sr = S[a:b]
-        sq, _ = to_frenet(P[a:b], Sr, TH[a:b], q)
-        lo = np.searchsorted(Sr, sq.min() - margin)
-        hi = np.searchsorted(Sr, sq.max() + margin)
-        i0 = max(lo - 1, 0)
-        i1 = min(hi + 1, b - a)
+    route_posterior.dtw_distances`, which calls it).
+
+    Python around two kernels: called once a step on ~10 candidates, its loop costs tens of
+    microseconds, while as one kernel it compiled for most of a second on a fresh install.
+    """
+    out = np.full(off.shape[0] - 1, np.inf)
+    routes = np.flatnonzero(cand)
+    if routes.size == 0:
+        return out
+    if len(q) == 0:
+        raise ValueError("windowed_dtw_all: the query has no points")
+    lo, hi = off[routes], off[routes + 1]
+    sq = np.empty((routes.size, len(q)))
+    _frenet_into(P, S, TH, lo, hi, q, sq, np.empty_like(sq))
+    prev, cur = np.empty(max(len(P), 2)), np.empty(max(len(P), 2))  # fit any one path's vertices
+    # the query's arc-length span on each path (NaN if any projection is), widened by the margin
+    top = sq.max(1)
+    span = np.stack([sq.min(1) - margin, top + margin], 1)
+    for r, a, b, s_top, s_span in zip(routes.tolist(), lo.tolist(), hi.tolist(), top.tolist(), span):
+        i0, i1 = np.searchsorted(S[a:b], s_span).tolist()
+        i0, i1 = max(i0 - 1, 0), min(i1 + 1, b - a)
         if i1 - i0 >= 2:
-            ref = P[a + i0:a + i1].copy()
+            ref = P[a + i0:a + i1]
         else:
-            ref = np.empty((2, 2))
-            if sq.max() < 0:
-                ref[0] = P[a]
-                ref[1] = P[b - 1]
-            else:
-                ref[0] = P[b - 2]
-                ref[1] = P[b - 1]
-        out[r] = subsequence_dtw(q, ref)
+            # two vertices: the path's ends if the query lies before it, else its last segment
+            ref = np.array([P[a] if s_top < 0 else P[b - 2], P[b - 1]])
+        out[r] = _dtw_into(q, ref, prev, cur)
     return out

@@ -22,18 +22,31 @@ are given per step. Two features come from the same pass over the 3 × 3 circle 
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from particlepred._numba_cache import cache_for
 
 # before the first @njit: on a read-only install numba would otherwise refuse cache=True
 CACHE = cache_for(__file__)
 
+# What keeps the first call cheap on a fresh install, as in particlepred.geometry._kernels: one
+# explicit signature per kernel, so each compiles once, when this module is imported (lazily,
+# by the cost's first evaluation), whatever arrays it is given: C-contiguous float64 typed
+# read-only, which writable arrays convert to (the path's arrays are read-only, the rollout's
+# are not). And no allocation, min(), max() or np.searchsorted inside a kernel, each of which
+# compiles an implementation of its own (an np.zeros per dimension): the public functions
+# allocate the outputs with numpy and call the ``_..._into`` kernels.
+_R1 = types.Array(types.float64, 1, "C", readonly=True)
+_R2 = types.Array(types.float64, 2, "C", readonly=True)
+_R3 = types.Array(types.float64, 3, "C", readonly=True)
+_W1, _W2, _W3, _W4 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1], types.float64[:, :, :, ::1]
+_f8 = types.float64
+
 
 EPS = 0.05  # m, the smoothing of the penetration depth
 
 
-@njit(cache=CACHE)
+@njit((_f8, _f8), cache=CACHE)
 def _pair_terms(gap, gap_scale):
     """(φ, ∂φ/∂γ, ∂²φ/∂γ²) of the interaction and of the collision feature for one gap γ."""
     f = math.exp(-gap / gap_scale)
@@ -49,7 +62,23 @@ def _pair_terms(gap, gap_scale):
     return f, -f / gap_scale, f / (gap_scale * gap_scale), b * b, -2.0 * b * sg, 2.0 * sg * sg + 2.0 * b * sg * (1.0 - sg) / EPS
 
 
-@njit(cache=CACHE)
+@njit((_R1, _f8), cache=CACHE)
+def _segment(S, v):
+    """The path segment of arc length ``v``: ``np.searchsorted(S, v) - 1`` clipped to
+    [0, M - 2], by bisection (numpy's generic searchsorted costs more to compile than it
+    saves; a NaN ``v`` goes after every vertex, as in numpy)."""
+    lo = 0
+    hi = S.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if S[mid] < v or (v != v and S[mid] == S[mid]):
+            lo = mid + 1
+        else:
+            hi = mid
+    i = lo - 1 if lo > 1 else 0
+    return i if i < S.shape[0] - 2 else S.shape[0] - 2
+
+
 def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
     """Per step, for the interaction (index 0) and the collision feature (index 1): the values
     (F, 2), gradients in (s_t, d_t) (F, 2, 2) and Hessians (F, 2, 2, 2) for one future.
@@ -57,14 +86,22 @@ def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
     ``offsets`` (I,): the pred's circle offsets along its heading; ``ego`` (F, J, 2): the ego's
     circle centres per step.
     """
+    # the rollout's positions may come as any float64 view: the kernel takes C order only
+    s, d = np.ascontiguousarray(s, dtype=np.float64), np.ascontiguousarray(d, dtype=np.float64)
     F = s.shape[0]
-    M = S.shape[0]
     phi = np.zeros((F, 2))
     g = np.zeros((F, 2, 2))
     h = np.zeros((F, 2, 2, 2))
+    _derivs_into(s, d, S, P, TH, offsets, ego, float(r_sum), float(gap_scale), phi, g, h)
+    return phi, g, h
+
+
+@njit((_R1, _R1, _R1, _R2, _R1, _R1, _R3, _f8, _f8, _W2, _W3, _W4), cache=CACHE)
+def _derivs_into(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, phi, g, h):
+    """Add :func:`interaction_derivs`'s values, gradients and Hessians into ``phi``, ``g``, ``h``."""
+    F = s.shape[0]
     for t in range(F):
-        i = np.searchsorted(S, s[t]) - 1
-        i = min(max(i, 0), M - 2)
+        i = _segment(S, s[t])
         hh = S[i + 1] - S[i]
         q = (s[t] - S[i]) / hh
         k = (TH[i + 1] - TH[i]) / hh  # dθ/ds on this segment
@@ -100,10 +137,8 @@ def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
                     h[t, m, 0, 1] += asd
                     h[t, m, 1, 0] += asd
                     h[t, m, 1, 1] += add
-    return phi, g, h
 
 
-@njit(cache=CACHE)
 def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff=-1.0):
     """Σ_t of the interaction and the collision feature for N futures given as absolute arc
     lengths and offsets (N, F) -> (N, 2).
@@ -112,25 +147,36 @@ def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff=-1
     (each skipped pair would add less than exp(−cutoff / g)): the filter's weights use 20 m,
     an error below 1e-7 nats; the default computes every pair.
     """
+    s, d = np.ascontiguousarray(s, dtype=np.float64), np.ascontiguousarray(d, dtype=np.float64)
     N, F = s.shape
-    M = S.shape[0]
-    J = ego.shape[1]
     out = np.zeros((N, 2))
+    # (a plain function also for the default: a kernel with an explicit signature takes no
+    # omitted argument, and a second signature would compile the whole kernel again)
+    _values_into(s, d, S, P, TH, offsets, ego, float(r_sum), float(gap_scale), float(cutoff), out, np.zeros((F, 2)),
+                 np.zeros(F))
+    return out
+
+
+@njit((_R2, _R2, _R1, _R2, _R1, _R1, _R3, _f8, _f8, _f8, _W2, _W2, _W1), cache=CACHE)
+def _values_into(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff, out, ec, reach_e):
+    """Add :func:`interaction_values` into ``out`` (N, 2); ``ec`` (F, 2) and ``reach_e`` (F,):
+    zeroed scratch for the ego's centre and reach per step."""
+    N, F = s.shape
+    J = ego.shape[1]
     reach_p = 0.0
     for c in offsets:
-        reach_p = max(reach_p, abs(c))
-    ec = np.zeros((F, 2))
-    reach_e = np.zeros(F)
+        # (conditionals rather than max(): the same value, nothing more to compile)
+        reach_p = abs(c) if abs(c) > reach_p else reach_p
     for t in range(F):
         for j in range(J):
             ec[t, 0] += ego[t, j, 0] / J
             ec[t, 1] += ego[t, j, 1] / J
         for j in range(J):
-            reach_e[t] = max(reach_e[t], math.hypot(ego[t, j, 0] - ec[t, 0], ego[t, j, 1] - ec[t, 1]))
+            rj = math.hypot(ego[t, j, 0] - ec[t, 0], ego[t, j, 1] - ec[t, 1])
+            reach_e[t] = rj if rj > reach_e[t] else reach_e[t]
     for n in range(N):
         for t in range(F):
-            i = np.searchsorted(S, s[n, t]) - 1
-            i = min(max(i, 0), M - 2)
+            i = _segment(S, s[n, t])
             q = (s[n, t] - S[i]) / (S[i + 1] - S[i])
             ang = TH[i] + q * (TH[i + 1] - TH[i])
             tx, ty = math.cos(ang), math.sin(ang)
@@ -145,4 +191,3 @@ def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff=-1
                     terms = _pair_terms(math.sqrt(dx * dx + dy * dy + 1e-9) - r_sum, gap_scale)
                     out[n, 0] += terms[0]
                     out[n, 1] += terms[3]
-    return out

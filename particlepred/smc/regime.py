@@ -32,7 +32,11 @@ import numpy as np
 
 from particlepred.smc.ratio import GridSummary
 
-MIN_SWITCH_RATE = 0.05  # per second: a driver who changes mode is followed within a few steps
+# per second. The floor keeps a mode change reachable: from a settled mode the other one's
+# log-odds start near log(ε·ρ) (ε = 1 − exp(−λ·dt), 0.01 at 0.2 s), so a switch to a mode of
+# propensity ρ = 0.5 is followed after about 5.3 nats of evidence (a few steps at 1–2 nats a
+# step), and to one of ρ = 0.002 (the 1 s fit) only after about 10.8.
+MIN_SWITCH_RATE = 0.05
 
 
 class RegimePosterior(GridSummary):
