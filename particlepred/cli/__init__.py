@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _data_args, _float_in, _int_at_least, _png
+from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _data_args, _engine_args, _float_in, _int_at_least, _png
 from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
 from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
 from particlepred.cli.models import cmd_calibrate, cmd_evaluate, cmd_fit_irl, cmd_train
@@ -42,6 +42,7 @@ def build_parser():
     p.add_argument("--json", help="write the JSON summary here")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--future-s", type=float, default=1.0, choices=[1.0, 3.0], help="future horizon, s")
+    _engine_args(p)
     p.set_defaults(func=cmd_scenes)
 
     p = sub.add_parser("train", help="train the CVAE")
@@ -88,6 +89,7 @@ def build_parser():
     p.add_argument("--interaction-from", default=None,
                    help="fix the interaction's per-step weight to that of this cost file (e.g. the 3 s cost) "
                         "instead of fitting it")
+    _engine_args(p)
     p.set_defaults(func=cmd_fit_irl)
 
     p = sub.add_parser("evaluate", help="score the CVAE and the baselines on the same windows")
@@ -112,6 +114,7 @@ def build_parser():
                    help="with --filter: observation noise floor, m, in [0, 10] (default: fitted)")
     p.add_argument("--plan", choices=["recorded", "constant-speed"], default="recorded",
                    help="with --filter: the ego's plan, its recorded future (default) or holding its velocity")
+    _engine_args(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("stream", help="run the prediction filter along one pair of a recording")

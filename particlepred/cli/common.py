@@ -166,6 +166,7 @@ def parse_pair(text):
 
 def _check_arguments(args):
     """Argument combinations each command refuses, checked before any import or load."""
+    _check_engine(args)
     if getattr(args, "pair", None):
         parse_pair(args.pair)
     if getattr(args, "stride", None) and getattr(args, "ego", "recorded") != "recorded":
@@ -211,7 +212,8 @@ def check_outputs(args):
             continue
         flag = "--" + key.replace("_", "-")
         _output_path(getattr(args, key), flag, folder=(args.command, key) in FOLDER_OUTPUTS)
-    for key in ("model", "irl", "routes", "files", "val_files", "data_dir", "pair", "interaction_from", "features"):
+    for key in ("model", "irl", "routes", "files", "val_files", "data_dir", "pair", "interaction_from", "features",
+                "ray_address", "cache_dir"):
         value = getattr(args, key, None)
         if isinstance(value, str) and not value.strip():
             raise ParticlepredError(f"--{key.replace('_', '-')}: empty value")
@@ -222,6 +224,97 @@ def _scenes_for(files, routes, n_future):
     from particlepred.scenes.selection import Criteria
 
     return build_scenes(files, routes, Criteria(n_future=n_future))
+
+
+def _engine_args(p):
+    """``--workers``, ``--engine``, ``--ray-address`` and ``--cache-dir`` of the commands that
+    shard by recording (:mod:`particlepred.evaluation.shards`)."""
+    p.add_argument("--workers", type=_int_at_least(1, 1024), default=None,
+                   help="shard by recording over this many local processes, this one included (default 1), "
+                        "or with --engine ray the CPUs of the local Ray cluster started for the run")
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local processes (default) or Ray tasks (pip install -e \".[ray]\")")
+    p.add_argument("--ray-address", default=None,
+                   help="with --engine ray: an existing cluster (e.g. auto, or ray://host:10001)")
+    p.add_argument("--cache-dir", default=os.environ.get("PARTICLEPRED_CACHE_DIR") or None,
+                   help="keep each recording's extracted scenes here, so a second run skips extraction "
+                        "(default: $PARTICLEPRED_CACHE_DIR, else none)")
+
+
+def _check_engine(args):
+    """The engine's arguments, before any work: an address without Ray, Ray not installed, a
+    cache folder that is a file."""
+    if getattr(args, "ray_address", None) is not None and getattr(args, "engine", "local") != "ray":
+        raise ParticlepredError("--ray-address names a Ray cluster: add --engine ray")
+    if getattr(args, "engine", "local") == "ray":
+        import importlib.util
+
+        from particlepred.evaluation.engine import RAY_MISSING
+
+        if importlib.util.find_spec("ray") is None:
+            raise ParticlepredError(RAY_MISSING)
+    cache = getattr(args, "cache_dir", None)
+    if cache is not None and os.path.exists(cache) and not os.path.isdir(cache):
+        raise ParticlepredError(f"--cache-dir {cache}: exists and is not a folder")
+
+
+def engine_of(args):
+    """The :class:`~particlepred.evaluation.engine.Engine` of a command's arguments, with the
+    torch thread count :func:`particlepred.cli.set_threads` gave this process."""
+    from particlepred.evaluation.engine import Engine
+
+    return Engine(workers=getattr(args, "workers", None), kind=getattr(args, "engine", "local"),
+                  address=getattr(args, "ray_address", None), threads=int(os.environ.get("OMP_NUM_THREADS") or 1))
+
+
+def routes_path(args):
+    """The route set file a command reads: ``--routes``, else the scenario's shipped one."""
+    from particlepred.resources import routeset_path
+
+    return os.fspath(args.routes or routeset_path(args.scenario))
+
+
+SCENE_MODULES = ("particlepred.scenes.build",)  # what a worker imports first, by command
+EVAL_MODULES = SCENE_MODULES + ("particlepred.evaluation.evaluate", "particlepred.evaluation.planning_eval",
+                                "particlepred.evaluation.filter_eval")
+PREDICT_MODULES = SCENE_MODULES + ("particlepred.evaluation.predict",)
+
+
+def runner(args, art=None, modules=()):
+    """A :class:`~particlepred.evaluation.engine.Runner` for the command's engine; its local
+    workers start on entry and import ``modules`` and load ``art`` (an
+    :class:`~particlepred.evaluation.shards.Artifacts`) while this process loads its own."""
+    from particlepred.evaluation.engine import Runner
+    from particlepred.evaluation.shards import warm
+
+    return Runner(engine_of(args), warm=(warm, (tuple(modules), art)))
+
+
+def primed(art, **loaded):
+    """The parent's loaded artifacts (``predictor``, ``cost_model``, ``routeset``,
+    ``recordings``), used by the shards that run in this process instead of loading them again."""
+    from particlepred.evaluation.shards import primed as _primed
+
+    return _primed(art, **loaded)
+
+
+def scene_parts(run, args, files, routes, n_future):
+    """Each recording's windows (a shard each on ``run``), through ``--cache-dir``;
+    ``routes`` a route set file or a set."""
+    from particlepred.evaluation.shards import extract_scenes
+    from particlepred.scenes.selection import Criteria
+
+    return extract_scenes(run, files, routes, Criteria(n_future=n_future), cache=getattr(args, "cache_dir", None),
+                          label=f"particlepred {args.command}: scenes")
+
+
+def sharded_scenes(run, args, files, routeset, n_future, routes=None):
+    """:func:`_scenes_for` sharded by recording: the same set, from :func:`scene_parts`."""
+    from particlepred.evaluation.shards import merge_scenes
+    from particlepred.scenes.selection import Criteria
+
+    parts = scene_parts(run, args, files, routes_path(args) if routes is None else routes, n_future)
+    return merge_scenes(parts, routeset, Criteria(n_future=n_future))
 
 
 MAX_INT = 1_000_000  # a fixed cap on counts (epochs, samples, strides): not one that depends on the machine

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import os
 
-from particlepred.cli.common import _load_routes, _scenes_for, check_horizons, write_json
+from particlepred.cli.common import (SCENE_MODULES, _load_routes, _scenes_for, check_horizons, primed, routes_path, runner,
+                                     sharded_scenes, write_json)
 from particlepred.cli.filtering import _stream_pair
 from particlepred.errors import ParticlepredError
 
@@ -26,10 +27,15 @@ def cmd_scenes(args):
     from particlepred.io import scenario_paths, select_files
     from particlepred.scenes.summary import summarize
 
-    rs = _load_routes(args)
-    _, track_dir = scenario_paths(args.data_dir, args.scenario)
-    files = select_files(track_dir, args.files)
-    scenes = _scenes_for(files, rs, int(round(args.future_s / 0.2)))
+    from particlepred.evaluation.shards import Artifacts
+
+    art = Artifacts(routes=routes_path(args))
+    with runner(args, art, SCENE_MODULES) as run:
+        rs = _load_routes(args)
+        _, track_dir = scenario_paths(args.data_dir, args.scenario)
+        files = select_files(track_dir, args.files)
+        with primed(art, routeset=rs):
+            scenes = sharded_scenes(run, args, files, rs, int(round(args.future_s / 0.2)))
     summary = summarize(scenes, rs)  # all the work first, then the outputs: an interrupt leaves none
     scenes.save(args.out)
     if args.json:

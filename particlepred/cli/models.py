@@ -6,7 +6,8 @@ import os
 
 import numpy as np
 
-from particlepred.cli.common import _check_entrance, _load_routes, _scenes_for, check_horizons, write_json
+from particlepred.cli.common import (EVAL_MODULES, SCENE_MODULES, _check_entrance, _load_routes, _scenes_for, check_horizons,
+                                     primed, routes_path, runner, scene_parts, sharded_scenes, write_json)
 from particlepred.errors import ParticlepredError
 
 
@@ -95,15 +96,24 @@ def cmd_calibrate(args):
 
 
 def cmd_evaluate(args):
-    from particlepred.evaluation.evaluate import entrance_mask, evaluate
-    from particlepred.io import scenario_paths, select_files
-    from particlepred.learning.predictor import CVAEPredictor
-    from particlepred.viz import plot_samples, save_figure
+    from particlepred.evaluation.shards import Artifacts
 
     if args.model is None:  # the shipped default of the horizon
         from particlepred.resources import models_dir
 
         args.model = os.fspath(models_dir() / f"cvae-ft-{args.horizon:g}s")
+    art = Artifacts(model=args.model, irl=args.irl, routes=routes_path(args))
+    with runner(args, art, EVAL_MODULES) as run:  # its workers warm up while this process loads
+        _evaluate(args, run, art)
+
+
+def _evaluate(args, run, art):
+    from particlepred.evaluation.evaluate import check_scenes, cvae_summary, entrance_mask
+    from particlepred.evaluation.shards import evaluate_shard
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.viz import plot_samples, save_figure
+
     pred = CVAEPredictor.load(args.model)
     horizon = args.horizon
     if int(round(horizon / 0.2)) != pred.n_future:
@@ -125,44 +135,41 @@ def cmd_evaluate(args):
     _check_entrance(rs, args.entrance)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
-    scenes = _scenes_for(files, rs, pred.n_future)
-    if args.entrance is not None:
-        scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
-    if args.tracker_noise:
-        from particlepred.learning.augment import tracked_histories
+    with primed(art, predictor=pred, cost_model=cost_model, routeset=rs):
+        scenes = sharded_scenes(run, args, files, rs, pred.n_future)
+        if args.entrance is not None:
+            scenes = scenes.take(entrance_mask(scenes, rs, args.entrance))
+        if args.tracker_noise:
+            from particlepred.learning.augment import tracked_histories
 
-        if not (np.isfinite(args.tracker_noise) and args.tracker_noise > 0):
-            raise ParticlepredError(f"--tracker-noise must be > 0 metres, got {args.tracker_noise}")
-        # histories as a KF tracker on noisy positions delivers them; the futures stay recorded
-        scenes = tracked_histories(scenes, args.tracker_noise, np.random.default_rng(args.seed), exact=True)
-    result, samples = evaluate(pred, scenes, rs, n_samples=args.n_samples, seed=args.seed)
+            if not (np.isfinite(args.tracker_noise) and args.tracker_noise > 0):
+                raise ParticlepredError(f"--tracker-noise must be > 0 metres, got {args.tracker_noise}")
+            # histories as a KF tracker on noisy positions delivers them (one generator over
+            # all windows, here in the parent); the futures stay recorded
+            scenes = tracked_histories(scenes, args.tracker_noise, np.random.default_rng(args.seed), exact=True)
+        check_scenes(pred, scenes)
+        parts = run.map(evaluate_shard, _eval_shards(args, art, pred, scenes), label="particlepred evaluate",
+                        count=lambda p: p["n_windows"])
+    result, samples = cvae_summary(pred, scenes, [p["cvae"] for p in parts])
     result.update(scenario=args.scenario, files=scenes.meta["files"], model=str(args.model), entrance=args.entrance,
                   tracker_noise_m=args.tracker_noise)
     if args.irl:
-        from particlepred.evaluation.planning_eval import evaluate_mpc
+        from particlepred.evaluation.planning_eval import mpc_summary
+        from particlepred.planning.fit import references
         from particlepred.viz import plot_cost_check
 
-        # the pred's path is the route posterior's choice, as for the CVAE
-        from particlepred.smc.regime import pretrained_settings
-
-        planning = evaluate_mpc(cost_model, scenes, rs, routes=samples["routes"][:, 0], examples=3,
-                                scale=pretrained_settings(pred.n_future).get("rational_scale"))
+        planning = mpc_summary([p["mpc"] for p in parts])
         result["methods"]["mpc"] = planning["method"]
         result["cost_check"] = planning["cost_check"]
         result["rational_density"] = planning["density"]
-        from particlepred.planning.fit import references
-
         # the demonstrations' future positions on their driven routes, per demonstration
         result["irl_loglik"] = references(cost_model, scenes, rs)
         if args.cost_figure and planning["examples"]:
             save_figure(plot_cost_check(scenes, planning["examples"]), args.cost_figure)
     if args.filter:
-        from particlepred.evaluation.filter_eval import evaluate_filter
+        from particlepred.evaluation.filter_eval import METHODS, filter_summary
 
-        from particlepred.evaluation.filter_eval import METHODS
-
-        fe = evaluate_filter(pred, cost_model, scenes, rs, n_particles=args.filter_particles, seed=args.seed,
-                             pair_stride=args.pair_stride, obs_sigma_m=args.obs_sigma, plan=args.plan)
+        fe = filter_summary([p["filter"] for p in parts], args.seed)
         for name in METHODS:
             result["methods"][name] = fe[name]
         result["filter_streams"] = {"n_pairs": fe["n_pairs"], "n_windows": fe["n_windows"], "obs_sigma_m": args.obs_sigma,
@@ -196,6 +203,29 @@ def cmd_evaluate(args):
     print(f"{result['n_windows']} windows")
 
 
+def _eval_shards(args, art, pred, scenes):
+    """One :class:`~particlepred.evaluation.shards.EvalShard` per recording of ``scenes``: the
+    filter's pairs are every ``--pair-stride``-th of all recordings' pairs, chosen here."""
+    from particlepred.evaluation.shards import EvalShard, by_recording, split_pairs
+
+    mpc = None
+    if args.irl:
+        from particlepred.smc.regime import pretrained_settings
+
+        # the pred's path is the route posterior's choice, as for the CVAE
+        mpc = {"examples": 3, "scale": pretrained_settings(pred.n_future).get("rational_scale")}
+    subs = by_recording(scenes)
+    pairs = [None] * len(subs)
+    if args.filter:
+        from particlepred.evaluation.filter_eval import stride_pairs
+
+        pairs = split_pairs(stride_pairs(scenes, args.pair_stride), scenes)
+    return [EvalShard(art, sub, args.n_samples, args.seed, mpc,
+                      None if p is None else {"pairs": p, "n_particles": args.filter_particles, "plan": args.plan,
+                                              "obs_sigma_m": args.obs_sigma})
+            for sub, p in zip(subs, pairs)]
+
+
 def cmd_fit_irl(args):
     from particlepred.io import scenario_paths, select_files
     from particlepred.planning.features import ALL_FEATURES
@@ -216,7 +246,15 @@ def cmd_fit_irl(args):
     train_f, held_f = files[:-n_held], files[-n_held:]
     if not train_f:
         raise ParticlepredError("fit-irl needs at least two recordings (training and held-out)")
-    tr, he = _scenes_for(train_f, rs, n_steps), _scenes_for(held_f, rs, n_steps)
+    from particlepred.evaluation.shards import Artifacts, merge_scenes
+    from particlepred.scenes.selection import Criteria
+
+    # the extraction is sharded by recording; the fit itself runs here
+    art = Artifacts(routes=routes_path(args))
+    with runner(args, art, SCENE_MODULES) as run, primed(art, routeset=rs):
+        parts = scene_parts(run, args, train_f + held_f, routes_path(args), n_steps)
+    crit = Criteria(n_future=n_steps)
+    tr, he = merge_scenes(parts[: len(train_f)], rs, crit), merge_scenes(parts[len(train_f) :], rs, crit)
     w_int = None
     if args.interaction_from:
         from particlepred.planning.irl import CostModel

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
-from particlepred.cli.common import _scenes_for, check_horizons, write_json
+from particlepred.cli.common import PREDICT_MODULES, _engine_args, check_horizons, routes_path, runner, scene_parts, write_json
 from particlepred.errors import ParticlepredError
 
 
@@ -24,6 +25,7 @@ def add_parser(sub, data_args, int_at_least, max_particles, max_seed):
     p.add_argument("--seed", type=int_at_least(0, max_seed), default=0)
     p.add_argument("--modes", choices=["coverage", "kmeans"], default="coverage",
                    help="how the six modalities are taken from a set (default: greedy coverage of the miss box)")
+    _engine_args(p)
     p.set_defaults(func=cmd_predict)
 
 
@@ -49,15 +51,27 @@ def _routes(args, map_path, files):
 def cmd_predict(args):
     if not args.out.endswith(".csv"):
         raise ParticlepredError(f"--out {args.out}: the submission must be a .csv file")
-    from particlepred.evaluation.interpret import recording_name, score_csv, write_csv
-    from particlepred.evaluation.predict import predict_cases
-    from particlepred.io import read_tracks, scenario_paths, select_files
-    from particlepred.learning.predictor import CVAEPredictor
-    from particlepred.planning.costmodel import CostModel
+    from particlepred.evaluation.shards import Artifacts
     from particlepred.resources import models_dir
 
     args.model = args.model or os.fspath(models_dir() / f"cvae-ft-{args.horizon:g}s")
     args.irl = args.irl or os.fspath(models_dir() / ("irl-ft" if args.horizon == 1.0 else "irl-ft-3s") / "cost.json")
+    shipped = os.path.exists(routes_path(args))  # else a route set is fitted below, and travels as it is
+    art = Artifacts(model=args.model, irl=args.irl, routes=routes_path(args) if shipped else None)
+    with runner(args, art, PREDICT_MODULES) as run:  # its workers warm up while this process loads
+        _predict(args, run, art)
+
+
+def _predict(args, run, art):
+    from particlepred.evaluation.filter_eval import stride_pairs
+    from particlepred.evaluation.interpret import recording_name, score_csv, write_csv
+    from particlepred.evaluation.predict import predict_summary
+    from particlepred.evaluation.shards import PredictShard, by_recording, merge_scenes, predict_shard, primed, split_pairs
+    from particlepred.io import read_tracks, scenario_paths, select_files
+    from particlepred.learning.predictor import CVAEPredictor
+    from particlepred.planning.costmodel import CostModel
+    from particlepred.scenes.selection import Criteria
+
     pred, cost = CVAEPredictor.load(args.model), CostModel.load(args.irl)
     if pred.n_future != int(round(args.horizon / 0.2)):
         raise ParticlepredError(f"{args.model}: the model predicts {pred.n_future * 0.2:g} s, not {args.horizon:g} s")
@@ -65,13 +79,22 @@ def cmd_predict(args):
     map_path, track_dir = scenario_paths(args.data_dir, args.scenario)
     files = select_files(track_dir, args.files)
     rs = _routes(args, map_path, files)
-    scenes = _scenes_for(files, rs, pred.n_future)
-    if scenes.n_windows == 0:
-        raise ParticlepredError("no cases: the selected recordings have no interacting pairs")
-    recordings = {recording_name(f): read_tracks(f) for f in files}
-    rows, result = predict_cases(pred, cost, scenes, rs, recordings, conditional=args.conditional,
-                                 n_particles=args.n_particles, seed=args.seed, pair_stride=args.pair_stride,
-                                 selection=args.modes)
+    if art.routes is None:  # fitted in this run: the workers get the set itself
+        art = replace(art, routes=rs)
+    with primed(art, predictor=pred, cost_model=cost, routeset=rs):
+        crit = Criteria(n_future=pred.n_future)
+        scenes = merge_scenes(scene_parts(run, args, files, art.routes, pred.n_future), rs, crit)
+        if scenes.n_windows == 0:
+            raise ParticlepredError("no cases: the selected recordings have no interacting pairs")
+        recordings = {recording_name(f): read_tracks(f) for f in files}
+        subs = by_recording(scenes)
+        paths = [files[int(sub.arrays["file"][0])] for sub in subs]
+        options = dict(conditional=args.conditional, n_particles=args.n_particles, seed=args.seed, selection=args.modes)
+        tasks = [PredictShard(art, sub, path, pairs, options)
+                 for sub, path, pairs in zip(subs, paths, split_pairs(stride_pairs(scenes, args.pair_stride), scenes))]
+        with primed(art, recordings={p: recordings[recording_name(p)] for p in paths}):
+            parts = run.map(predict_shard, tasks, label="particlepred predict", count=lambda p: p["n_windows"])
+    rows, result = predict_summary(parts, scenes, pred.n_future, args.conditional, args.modes)
     result.update(scenario=args.scenario, files=[recording_name(f) for f in files], model=args.model, irl=args.irl,
                   n_particles=args.n_particles, seed=args.seed, command="particlepred " + " ".join(args.argv))
     write_csv(rows, args.out)

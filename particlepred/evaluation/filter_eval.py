@@ -109,8 +109,26 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
         ``n_pairs``, ``n_windows``, ``evidence_gain`` (paired bootstrap of the filter's log
         evidence per step over each other method's), ``log_l`` (per method with a regime, per
         pair: the (log p_R, log p_L) pairs of every assimilated observation, for fitting ρ₀ and
-        λ) and, with ``bandwidths``, ``log_l_learned_by_bandwidth``.
+        λ) and, with ``bandwidths``, ``log_l_learned_by_bandwidth``. The same as
+        :func:`filter_summary` of :func:`filter_rows` on the pairs' recordings one by one
+        (what ``particlepred evaluate --filter`` runs, with or without ``--workers``).
     """
+    pairs = stride_pairs(scenes, pair_stride)
+    part = filter_rows(predictor, cost_model, scenes, routeset, pairs, n_particles, seed, methods, bandwidths, plan,
+                       **filter_kw)
+    return filter_summary([part], seed)
+
+
+def stride_pairs(scenes, pair_stride=1):
+    """Every ``pair_stride``-th pair (file, ego, pred) of ``scenes``, in key order (P, 3)."""
+    return np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
+
+
+def filter_rows(predictor, cost_model, scenes, routeset, pairs, n_particles=1000, seed=0, methods=METHODS,
+                bandwidths=(), plan="recorded", **filter_kw):
+    """The per-window pieces of :func:`evaluate_filter` for ``pairs`` (P, 3), each streamed with
+    its own seed (:func:`pair_seed`), so pieces of different recordings merge
+    (:func:`filter_summary`) into what one run over all of them gives."""
     a, H = scenes.arrays, scenes.n_hist
     F = predictor.n_future
     if plan not in ("recorded", "constant-speed"):
@@ -118,12 +136,11 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
     t = 0.2 * np.arange(1, F + 1)
     plans = (a["ego_xy"][:, H : H + F] if plan == "recorded"
              else a["ego_xy"][:, H - 1, None] + a["ego_v"][:, H - 1, None] * t[None, :, None])
-    pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
-    out, per_pair, log_l, by_bw = {}, {}, {}, {float(h): [] for h in bandwidths}
-    interacting = None
+    rows, per_pair, log_l, by_bw = {}, {}, {}, {float(h): [] for h in bandwidths}
+    inter = []
     for name in methods:
-        rows = {k: [] for k in ("mean", "gt", "six", "eade", "coll", "evidence", "es", "cov", "nll", "rho", "share")}
-        inter, per_pair[name], log_l[name] = [], {}, []
+        rows[name] = {k: [] for k in ("mean", "gt", "six", "eade", "coll", "evidence", "es", "cov", "nll", "rho", "share")}
+        per_pair[name], log_l[name] = {}, []
         for pk in pairs:
             ws = scenes.pair_windows(pk)
             ps = pair_seed(seed, pk)
@@ -136,6 +153,7 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
             f = PredictionFilter(predictor, cost_model, routeset, n_particles=n_particles, seed=ps, **kw)
             key = tuple(int(v) for v in pk)
             per_pair[name][key], seq = [], []
+            r_ = rows[name]
             for k, w in enumerate(ws):
                 if k and a["t0"][w] - a["t0"][ws[k - 1]] != 2:  # not the next 0.2 s (t0 in 10 Hz frames)
                     f.reset()
@@ -154,30 +172,42 @@ def evaluate_filter(predictor, cost_model, scenes, routeset, n_particles=1000, s
                 if np.isfinite(ev):
                     per_pair[name][key].append(ev)
                 gt = a["pred_xy"][w, H : H + F]
-                rows["mean"].append(r.pred_xy.mean(0))
-                rows["gt"].append(gt)
-                rows["six"].append(r.pred_xy[rng.choice(len(r.pred_xy), 6, replace=False)])
-                rows["eade"].append(float(np.hypot(*(r.pred_xy - gt).transpose(2, 0, 1)).mean()))
-                rows["coll"].append(r.collision_rate)
-                rows["evidence"].append(ev)
-                rows["es"].append(energy_score(r.pred_xy, gt, rng))
-                rows["cov"].append(coverage90(r.pred_xy, gt))
-                rows["nll"].append(horizon_nll(r.pred_xy, gt))
-                rows["rho"].append(r.rho_mean)
-                rows["share"].append(r.rational_share)
+                r_["mean"].append(r.pred_xy.mean(0))
+                r_["gt"].append(gt)
+                r_["six"].append(r.pred_xy[rng.choice(len(r.pred_xy), 6, replace=False)])
+                r_["eade"].append(float(np.hypot(*(r.pred_xy - gt).transpose(2, 0, 1)).mean()))
+                r_["coll"].append(r.collision_rate)
+                r_["evidence"].append(ev)
+                r_["es"].append(energy_score(r.pred_xy, gt, rng))
+                r_["cov"].append(coverage90(r.pred_xy, gt))
+                r_["nll"].append(horizon_nll(r.pred_xy, gt))
+                r_["rho"].append(r.rho_mean)
+                r_["share"].append(r.rational_share)
                 if name == methods[0]:  # the same windows for every method
                     inter.append(bool(recorded_gap(scenes, w, F) < 3.0 or r.collision_rate_learned > 0))
             log_l[name].append(np.array(seq).reshape(-1, 2).tolist())
-        if interacting is None:
-            interacting = np.array(inter, bool)
-        all_idx = np.arange(len(rows["gt"]))
-        out[name] = _summary(rows, all_idx)
+    return {"methods": list(methods), "rows": rows, "interacting": inter, "per_pair": per_pair, "log_l": log_l,
+            "by_bw": by_bw, "n_pairs": int(len(pairs))}
+
+
+def filter_summary(parts, seed=0):
+    """:func:`evaluate_filter`'s result from the pieces of :func:`filter_rows`, one part per
+    recording in key order (the bootstrap of the evidence gain drawn from ``seed``)."""
+    methods = parts[0]["methods"]
+    out = {}
+    interacting = np.array([v for p in parts for v in p["interacting"]], bool)
+    for name in methods:
+        rows = {k: [v for p in parts for v in p["rows"][name][k]] for k in parts[0]["rows"][name]}
+        out[name] = _summary(rows, np.arange(len(rows["gt"])))
         out[name]["interacting"] = _summary(rows, np.flatnonzero(interacting))
+    per_pair = {name: {k: v for p in parts for k, v in p["per_pair"][name].items()} for name in methods}
     rng = np.random.default_rng(seed)
     gains = {other: _bootstrap(per_pair["filter"], per_pair[other], rng) for other in methods
              if other != "filter" and "filter" in methods}
-    out.update(n_pairs=int(len(pairs)), n_windows=int(len(interacting)), evidence_gain=gains, log_l=log_l)
+    log_l = {name: [v for p in parts for v in p["log_l"][name]] for name in methods}
+    out.update(n_pairs=int(sum(p["n_pairs"] for p in parts)), n_windows=int(len(interacting)), evidence_gain=gains,
+               log_l=log_l)
+    by_bw = {h: [v for p in parts for v in p["by_bw"][h]] for h in parts[0]["by_bw"]}
     if by_bw:
         out["log_l_learned_by_bandwidth"] = {str(h): float(np.mean(v)) for h, v in by_bw.items()}
     return out
-

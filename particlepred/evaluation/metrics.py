@@ -36,7 +36,13 @@ def min_ade_fde(samples_xy, gt_xy, k=6):
 
 
 def collision_rate(pred_xy, pred_psi0, pred_dims, ego_xy, ego_psi0, ego_dims):
-    """Share of joint futures whose three-circle footprints overlap at any future step.
+    """Share of joint futures whose three-circle footprints overlap at any future step: the
+    mean of :func:`collision_hits`."""
+    return float(collision_hits(pred_xy, pred_psi0, pred_dims, ego_xy, ego_psi0, ego_dims).mean())
+
+
+def collision_hits(pred_xy, pred_psi0, pred_dims, ego_xy, ego_psi0, ego_dims):
+    """Whether each joint future's three-circle footprints overlap at any future step (W, N).
 
     Parameters
     ----------
@@ -52,7 +58,7 @@ def collision_rate(pred_xy, pred_psi0, pred_dims, ego_xy, ego_psi0, ego_dims):
         pred_xy[..., 1:, :], hp, pred_dims[:, None, 0], pred_dims[:, None, 1],
         ego_xy[..., 1:, :], he, ego_dims[:, None, 0], ego_dims[:, None, 1],
     )
-    return float(hit.mean())
+    return np.asarray(hit, dtype=bool).reshape(pred_xy.shape[:2])
 
 
 def coverage90(samples, truth):

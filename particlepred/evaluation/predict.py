@@ -17,6 +17,7 @@ import torch
 
 from particlepred.evaluation.filter_eval import pair_seed
 from particlepred.evaluation.interpret import case_frames, case_metrics, cover_modes, select_modes, summarise, to_10hz
+from particlepred.evaluation.shards import PREDICT_STREAM, recording_of, shard_seed
 from particlepred.learning.features import kf_prior
 from particlepred.smc.filter import PredictionFilter
 
@@ -52,7 +53,8 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
     predictor, cost_model, routeset
         The CVAE, the IRL cost of its horizon and the route set.
     scenes : SceneSet
-        Windows with their recorded futures (:func:`~particlepred.scenes.build.build_scenes`).
+        Windows with their recorded futures (:func:`~particlepred.scenes.build.build_scenes`),
+        in recording order.
     recordings : dict
         ``{name: Recording}`` at 10 Hz (:func:`~particlepred.io.read_tracks`), the ground truth.
     conditional : bool
@@ -67,16 +69,38 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
         The submission's rows (:data:`~particlepred.evaluation.interpret.COLUMNS`).
     result : dict
         ``n_cases``, ``n_windows_skipped`` (the recording lacks the target somewhere in the case),
-        ``methods`` (minADE, minFDE, MR per method) and ``by_scenario``.
+        ``methods`` (minADE, minFDE, MR per method) and ``by_scenario``. Recording by recording
+        (:func:`predict_rows`), then scored once (:func:`predict_summary`): what
+        ``particlepred predict`` computes, with or without ``--workers``.
     """
+    from particlepred.evaluation.shards import by_recording, split_pairs
+
+    check_selection(selection)
+    pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
+    subs = by_recording(scenes)
+    parts = [predict_rows(predictor, cost_model, sub, routeset, recordings[recording_of(sub)], ps, conditional=conditional,
+                          n_particles=n_particles, seed=seed, selection=selection, **filter_kw)
+             for sub, ps in zip(subs, split_pairs(pairs, scenes))]
+    return predict_summary(parts, scenes, predictor.n_future, conditional, selection)
+
+
+def check_selection(selection):
     if selection not in SELECTIONS:
         raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+
+
+def predict_rows(predictor, cost_model, scenes, routeset, recording, pairs, conditional=True, n_particles=1000, seed=0,
+                 selection="coverage", **filter_kw):
+    """The cases of one recording's windows ``scenes`` (its :class:`~particlepred.io.Recording`
+    at 10 Hz the ground truth) for its ``pairs`` (P, 3): the submission's rows, each method's
+    per-case scores and the count of the pairs' windows. The filter is seeded per pair; the CVAE
+    alone by the recording (:func:`~particlepred.evaluation.shards.shard_seed`) and the chunk."""
+    check_selection(selection)
     a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
     n10 = 2 * F
-    cases = _cases(scenes, recordings, n10)
+    cases = _cases(scenes, {recording_of(scenes): recording}, n10)
     last = a["pred_xy"][:, H - 1]
     per = {m: {} for m in METHODS}  # window -> modes (K, 2F, 2)
-    pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
     chosen = []
     for pk in pairs:
         ws = scenes.pair_windows(pk)
@@ -92,11 +116,12 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
                 chosen.append(w)
     chosen = np.array(sorted(chosen), dtype=int)
     # the CVAE alone, unconditioned: its samples reduced to six modalities the same way
+    chunk_seeds = shard_seed(seed, recording_of(scenes))[PREDICT_STREAM].generate_state(max(1, -(-len(chosen) // CHUNK)))
     for lo in range(0, len(chosen), CHUNK):
         ws = chosen[lo : lo + CHUNK]
         sub = scenes.take(ws)
         batch = predictor.batch(sub, routeset, "posterior", targets=False)
-        out = predictor.sample(batch, routeset, n_particles, torch.Generator().manual_seed(int(seed) + lo))
+        out = predictor.sample(batch, routeset, n_particles, torch.Generator().manual_seed(int(chunk_seeds[lo // CHUNK])))
         for j, w in enumerate(ws):
             rng = np.random.default_rng(pair_seed(seed, scenes.pair_keys()[w]) + int(a["t0"][w]))
             per["cvae"][w] = _modes(selection, to_10hz(out["xy"][j, :, 0], last[w]), rng)
@@ -124,9 +149,17 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
             for k in range(modes.shape[0]):
                 row[f"x{k + 1}"], row[f"y{k + 1}"] = float(modes[k, t, 0]), float(modes[k, t, 1])
             rows.append(row)
-    methods = {m: summarise(scores[m]) for m in METHODS}
-    scenario = scenes.meta.get("scenario", "unknown")
     n_windows = int(sum(len(scenes.pair_windows(pk)) for pk in pairs))
-    return rows, {"n_cases": int(len(chosen)), "n_windows_skipped": n_windows - int(len(chosen)),
-                  "horizon_s": round(F * 0.2, 6), "conditional": bool(conditional), "selection": selection, "methods": methods,
-                  "by_scenario": {scenario: methods}}
+    return {"rows": rows, "scores": scores, "n_cases": int(len(chosen)), "n_windows": n_windows}
+
+
+def predict_summary(parts, scenes, n_future, conditional, selection):
+    """:func:`predict_cases`' ``(rows, result)`` from the pieces of :func:`predict_rows`, one
+    part per recording in order."""
+    rows = [r for p in parts for r in p["rows"]]
+    methods = {m: summarise([s for p in parts for s in p["scores"][m]]) for m in METHODS}
+    n_cases, n_windows = sum(p["n_cases"] for p in parts), sum(p["n_windows"] for p in parts)
+    scenario = scenes.meta.get("scenario", "unknown")
+    return rows, {"n_cases": int(n_cases), "n_windows_skipped": int(n_windows - n_cases),
+                  "horizon_s": round(n_future * 0.2, 6), "conditional": bool(conditional), "selection": selection,
+                  "methods": methods, "by_scenario": {scenario: methods}}
