@@ -130,6 +130,19 @@ def test_the_score_matches_an_independent_computation_from_the_csv(submission):
     assert score["methods"]["particlepred"]["minFDE"] < 0.5 * score["methods"]["cv"]["minFDE"]
 
 
+def test_ratio_fixes_the_filter_s_r_and_is_recorded(submission, tmp_path):
+    _, adaptive = submission
+    assert adaptive["ratio"] == "adaptive"  # the 1 s default (evaluation/predict.py: RATIO)
+    out, js = tmp_path / "fixed.csv", tmp_path / "fixed.json"
+    assert main(["predict", "--data-dir", str(data_dir()), "--files", "033", "--horizon", "1", "--conditional",
+                 "--n-particles", "100", "--pair-stride", "4", "--ratio", "1", "--out", str(out), "--json", str(js)]) == 0
+    fixed = json.loads(js.read_text())
+    assert fixed["ratio"] == 1.0 and fixed["n_cases"] == adaptive["n_cases"]
+    # half the set is rational draws at r = 1, so the filter's modalities move; the others do not
+    assert fixed["methods"]["particlepred"] != adaptive["methods"]["particlepred"]
+    assert fixed["methods"]["cvae"] == adaptive["methods"]["cvae"]
+
+
 def test_a_malformed_submission_is_named_in_one_line(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("recording,case_id\nx,1\n")

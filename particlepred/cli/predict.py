@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from dataclasses import replace
 
-from particlepred.cli.common import PREDICT_MODULES, _engine_args, check_horizons, routes_path, runner, scene_parts, write_json
+from particlepred.cli.common import PREDICT_MODULES, _engine_args, _float_in, check_horizons, routes_path, runner, scene_parts, write_json
 from particlepred.errors import ParticlepredError
 
 
@@ -25,8 +25,19 @@ def add_parser(sub, data_args, int_at_least, max_particles, max_seed):
     p.add_argument("--seed", type=int_at_least(0, max_seed), default=0)
     p.add_argument("--modes", choices=["coverage", "kmeans"], default="coverage",
                    help="how the six modalities are taken from a set (default: greedy coverage of the miss box)")
+    p.add_argument("--ratio", type=_ratio, default="default",
+                   help="the filter's r = P_opt / P_s: a number in [0, 100] fixes it (the paper's filter), 'adaptive' "
+                        "runs the regime posterior; 'default' (the default) is the horizon's choice on validation "
+                        "(3 s: 1, 1 s: adaptive)")
     _engine_args(p)
     p.set_defaults(func=cmd_predict)
+
+
+def _ratio(text):
+    """``--ratio``: 'adaptive' (None), 'default' (the horizon's) or a fixed r in [0, 100]."""
+    if text in ("adaptive", "default"):
+        return None if text == "adaptive" else text
+    return _float_in(0.0, 100.0)(text)
 
 
 def _routes(args, map_path, files):
@@ -65,7 +76,7 @@ def cmd_predict(args):
 def _predict(args, run, art):
     from particlepred.evaluation.filter_eval import stride_pairs
     from particlepred.evaluation.interpret import recording_name, score_csv, write_csv
-    from particlepred.evaluation.predict import predict_summary
+    from particlepred.evaluation.predict import predict_summary, resolve_ratio
     from particlepred.evaluation.shards import PredictShard, by_recording, merge_scenes, predict_shard, primed, split_pairs
     from particlepred.io import read_tracks, scenario_paths, select_files
     from particlepred.learning.predictor import CVAEPredictor
@@ -89,14 +100,17 @@ def _predict(args, run, art):
         recordings = {recording_name(f): read_tracks(f) for f in files}
         subs = by_recording(scenes)
         paths = [files[int(sub.arrays["file"][0])] for sub in subs]
-        options = dict(conditional=args.conditional, n_particles=args.n_particles, seed=args.seed, selection=args.modes)
+        options = dict(conditional=args.conditional, n_particles=args.n_particles, seed=args.seed, selection=args.modes,
+                       fixed_ratio=args.ratio)
         tasks = [PredictShard(art, sub, path, pairs, options)
                  for sub, path, pairs in zip(subs, paths, split_pairs(stride_pairs(scenes, args.pair_stride), scenes))]
         with primed(art, recordings={p: recordings[recording_name(p)] for p in paths}):
             parts = run.map(predict_shard, tasks, label="particlepred predict", count=lambda p: p["n_windows"])
     rows, result = predict_summary(parts, scenes, pred.n_future, args.conditional, args.modes)
+    ratio = resolve_ratio(args.ratio, pred.n_future)
     result.update(scenario=args.scenario, files=[recording_name(f) for f in files], model=args.model, irl=args.irl,
-                  n_particles=args.n_particles, seed=args.seed, command="particlepred " + " ".join(args.argv))
+                  n_particles=args.n_particles, seed=args.seed, ratio="adaptive" if ratio is None else ratio,
+                  command="particlepred " + " ".join(args.argv))
     write_csv(rows, args.out)
     # particlepred's own score is recomputed from the file as written, as any scorer would
     result["methods"]["particlepred"] = result["by_scenario"][scenes.meta.get("scenario", "unknown")]["particlepred"] = \

@@ -20,8 +20,15 @@ from particlepred.evaluation.interpret import case_frames, case_metrics, cover_m
 from particlepred.evaluation.shards import PREDICT_STREAM, recording_of, shard_seed
 from particlepred.learning.features import kf_prior
 from particlepred.smc.filter import PredictionFilter
+from particlepred.smc.ratio import FixedRatio
 
 METHODS = ("particlepred", "cvae", "kf_ca", "cv")
+#: The filter's ratio r = P_opt / P_s for the submission, per horizon in model steps: None runs
+#: the adaptive regime posterior (the stream's default), a number the paper's fixed r. Chosen on
+#: validation (028-031, conditional) by minFDE and MR of the six modalities: at 3 s fixed r = 1
+#: gave 0.829 / 0.090 against 0.971 / 0.150 adaptive (r = 0.5: 0.862 / 0.102; r = 2: 0.834 / 0.092);
+#: at 1 s adaptive 0.095 / 0.000 against r = 1's 0.133 / 0.000 (docs/benchmark.md).
+RATIO = {5: None, 15: 1.0}
 SELECTIONS = ("coverage", "kmeans")
 
 
@@ -45,7 +52,7 @@ def _cases(scenes, recordings, n_frames):
 
 
 def predict_cases(predictor, cost_model, scenes, routeset, recordings, conditional=True, n_particles=1000, seed=0,
-                  pair_stride=1, selection="coverage", **filter_kw):
+                  pair_stride=1, selection="coverage", fixed_ratio="default", **filter_kw):
     """Predict and score every case.
 
     Parameters
@@ -62,6 +69,9 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
     selection : {"coverage", "kmeans"}
         How six modalities are taken from a set: :func:`~particlepred.evaluation.interpret.cover_modes`
         or :func:`~particlepred.evaluation.interpret.select_modes`.
+    fixed_ratio : float, None or "default"
+        The filter's r: a number fixes it (the paper's filter), None runs the adaptive regime
+        posterior, ``"default"`` takes the horizon's :data:`RATIO`.
 
     Returns
     -------
@@ -79,9 +89,24 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
     pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
     subs = by_recording(scenes)
     parts = [predict_rows(predictor, cost_model, sub, routeset, recordings[recording_of(sub)], ps, conditional=conditional,
-                          n_particles=n_particles, seed=seed, selection=selection, **filter_kw)
+                          n_particles=n_particles, seed=seed, selection=selection, fixed_ratio=fixed_ratio, **filter_kw)
              for sub, ps in zip(subs, split_pairs(pairs, scenes))]
     return predict_summary(parts, scenes, predictor.n_future, conditional, selection)
+
+
+def resolve_ratio(fixed_ratio, n_future):
+    """The r a submission runs at: ``"default"`` is the horizon's :data:`RATIO` (None: adaptive).
+
+    Examples
+    --------
+    >>> resolve_ratio("default", 15), resolve_ratio("default", 5), resolve_ratio(2.0, 15)
+    (1.0, None, 2.0)
+    """
+    if isinstance(fixed_ratio, str):
+        if fixed_ratio != "default":
+            raise ValueError(f"fixed_ratio must be a number, None or 'default', got {fixed_ratio!r}")
+        return RATIO.get(int(n_future))
+    return None if fixed_ratio is None else float(fixed_ratio)
 
 
 def check_selection(selection):
@@ -90,12 +115,16 @@ def check_selection(selection):
 
 
 def predict_rows(predictor, cost_model, scenes, routeset, recording, pairs, conditional=True, n_particles=1000, seed=0,
-                 selection="coverage", **filter_kw):
+                 selection="coverage", fixed_ratio="default", **filter_kw):
     """The cases of one recording's windows ``scenes`` (its :class:`~particlepred.io.Recording`
     at 10 Hz the ground truth) for its ``pairs`` (P, 3): the submission's rows, each method's
     per-case scores and the count of the pairs' windows. The filter is seeded per pair; the CVAE
-    alone by the recording (:func:`~particlepred.evaluation.shards.shard_seed`) and the chunk."""
+    alone by the recording (:func:`~particlepred.evaluation.shards.shard_seed`) and the chunk.
+    ``fixed_ratio`` as in :func:`predict_cases`."""
     check_selection(selection)
+    r = resolve_ratio(fixed_ratio, predictor.n_future)
+    if r is not None:
+        filter_kw = dict(filter_kw, ratio=FixedRatio(r))
     a, H, F = scenes.arrays, scenes.n_hist, predictor.n_future
     n10 = 2 * F
     cases = _cases(scenes, {recording_of(scenes): recording}, n10)
