@@ -21,7 +21,6 @@ validation recordings (FT 028-031).
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 WINDOW_MARGIN_M = 5.0
 MOVING_M = 0.2
@@ -143,6 +142,8 @@ def fit_tau(routeset, histories, truth, bounds=(0.01, 20.0)):
         lp = np.where(T, lp, -np.inf)
         m = lp.max(axis=1, keepdims=True)
         return -np.mean(m[:, 0] + np.log(np.exp(lp - m).sum(axis=1)))
+
+    from scipy.optimize import minimize_scalar  # only the fit needs it: a cold start skips its import
 
     res = minimize_scalar(nll, bounds=np.log(bounds), method="bounded")
     return float(np.exp(res.x)), {"n_informative": len(D), "mean_loglik": float(-res.fun)}

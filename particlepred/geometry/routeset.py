@@ -34,6 +34,9 @@ END_MARGIN_M = 2.0
 """...and project no further than this beyond the path's ends."""
 
 
+POINT_CACHE = 4096  # points a RouteSet keeps the projections of (a scene's recent points); cleared when full
+
+
 @dataclass(frozen=True, eq=False)
 class RouteSet:
     """Reference paths of one scenario.
@@ -122,6 +125,35 @@ class RouteSet:
         s, d = _kernels.project_all(*self.packed, np.ascontiguousarray(xy.reshape(-1, 2)))
         return s.reshape((len(self.paths),) + xy.shape[:-1]), d.reshape((len(self.paths),) + xy.shape[:-1])
 
+    @cached_property
+    def _point_cache(self):
+        return {}  # a point's bytes -> its (s, d) on every route (R, 2), filled by project_points
+
+    def __getstate__(self):
+        # the caches are rebuilt on demand; a pickled set (a checkpoint, a worker's copy) need not carry them
+        return {k: v for k, v in self.__dict__.items() if k not in ("_point_cache", "_frames", "packed")}
+
+    def project_points(self, xy):
+        """:meth:`project` of points (K, 2), each point's projections kept (up to
+        :data:`POINT_CACHE` of them): a stream's histories share all but their newest point from
+        one model step to the next, so each step projects one new point per vehicle on the R
+        routes instead of six. The same numbers as :meth:`project`, which projects each point
+        on its own."""
+        from particlepred.geometry import _kernels
+
+        xy = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+        cache = self._point_cache
+        keys = [pt.tobytes() for pt in xy]
+        new = [k for k, key in enumerate(keys) if key not in cache]
+        if new:
+            s, d = _kernels.project_all(*self.packed, xy[new])
+            if len(cache) + len(new) > POINT_CACHE:
+                cache.clear()  # a bounded memory: the next steps refill what they need
+            for j, k in enumerate(new):
+                cache[keys[k]] = np.stack([s[:, j], d[:, j]], -1)
+        sd = np.stack([cache[key] for key in keys], 1)  # (R, K, 2)
+        return sd[..., 0], sd[..., 1]
+
     def consistent(self, tracks_xy, max_d=CONSISTENT_D_M, margin=END_MARGIN_M):
         """Which routes each trajectory follows.
 
@@ -137,7 +169,8 @@ class RouteSet:
             within ``margin`` of its ends.
         """
         xy = np.asarray(tracks_xy, dtype=np.float64)
-        s, d = self.project(xy)
+        s, d = self.project_points(xy)
+        s, d = s.reshape((len(self.paths),) + xy.shape[:-1]), d.reshape((len(self.paths),) + xy.shape[:-1])
         valid = np.isfinite(d)
         L = np.array([p.length for p in self.paths])[:, None, None]
         ok = (np.abs(d) <= max_d) & (s >= -margin) & (s <= L + margin)

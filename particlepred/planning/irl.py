@@ -26,7 +26,6 @@ import math
 
 import numpy as np
 import torch
-from scipy.optimize import minimize
 
 from particlepred.planning.cost import Cost, to_block
 from particlepred.planning.features import NONLINEAR, offsets, stacked_matrices
@@ -110,6 +109,8 @@ def fit_theta(g, hq, hi, scales, names, theta0=None, floor=1e-4, fixed=None):
         val = -laplace_loglik(t, g, hq, hi, scales, names)
         val.backward()
         return float(val.detach()), t.grad.numpy().copy()
+
+    from scipy.optimize import minimize  # here, not at import: scipy.optimize costs 0.6 s, and only fits need it
 
     res = minimize(f, x0, jac=True, method="L-BFGS-B", bounds=bnds)
     return res.x, float(-res.fun)
