@@ -158,3 +158,23 @@ def test_route_posterior_rejects_nan_history(ft_routes):
     hist = np.full((6, 2), np.nan)
     with pytest.raises(ValueError, match="NaN"):
         route_posterior(ft_routes, hist)
+
+
+def test_cached_point_projections_equal_fresh_ones_across_a_cache_overflow(ft_routes, monkeypatch):
+    import pickle
+
+    import particlepred.geometry.routeset as routeset_module
+
+    rs = pickle.loads(pickle.dumps(ft_routes))  # a copy whose cache this test may fill
+    monkeypatch.setattr(routeset_module, "POINT_CACHE", 7)
+    rng = np.random.default_rng(0)
+    centre = ft_routes.paths[0].xy[len(ft_routes.paths[0].xy) // 2]
+    pts = centre + rng.normal(0.0, 5.0, (12, 2))
+    pts[3] = np.nan  # a missing point projects to NaN, cached or not
+    for window in (pts[:6], pts[4:10], pts[2:12], pts[[0, 0, 5, 5]], pts[:0]):
+        s, d = rs.project_points(window)  # the 10-point window overflows the 7-point cache
+        s_ref, d_ref = rs.project(window)
+        assert s.shape == s_ref.shape == (len(rs), len(window))
+        assert np.array_equal(s, s_ref, equal_nan=True) and np.array_equal(d, d_ref, equal_nan=True)
+    assert 0 < len(rs._point_cache) <= 7
+    assert "_point_cache" not in pickle.loads(pickle.dumps(rs)).__dict__  # pickles travel without it

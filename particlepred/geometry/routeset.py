@@ -144,14 +144,17 @@ class RouteSet:
         xy = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
         cache = self._point_cache
         keys = [pt.tobytes() for pt in xy]
-        new = [k for k, key in enumerate(keys) if key not in cache]
+        rows = [cache.get(key) for key in keys]  # read before a full cache is cleared below
+        new = [k for k, row in enumerate(rows) if row is None]
         if new:
             s, d = _kernels.project_all(*self.packed, xy[new])
             if len(cache) + len(new) > POINT_CACHE:
                 cache.clear()  # a bounded memory: the next steps refill what they need
             for j, k in enumerate(new):
-                cache[keys[k]] = np.stack([s[:, j], d[:, j]], -1)
-        sd = np.stack([cache[key] for key in keys], 1)  # (R, K, 2)
+                rows[k] = cache[keys[k]] = np.stack([s[:, j], d[:, j]], -1)
+        if not rows:
+            return np.zeros((len(self.paths), 0)), np.zeros((len(self.paths), 0))
+        sd = np.stack(rows, 1)  # (R, K, 2)
         return sd[..., 0], sd[..., 1]
 
     def consistent(self, tracks_xy, max_d=CONSISTENT_D_M, margin=END_MARGIN_M):
