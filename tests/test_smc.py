@@ -274,7 +274,7 @@ def test_weights_are_target_over_proposal_per_component(stream, ft_routes):
     m = f.model
     lrn = m.learned(one, plan, f.torch_generator)
     rat = m.rational(one, lrn.plan, lrn.route, lrn.batch.route_probs[0, 0])
-    xy_r, which = m.draw_rational(rat, 7, np.random.default_rng(0))
+    xy_r, which, _ = m.draw_rational(rat, 7, np.random.default_rng(0))
     n_k = len(lrn.keep)
     for share in (0.2, 0.5, 0.8):
         lw = m.log_weights(lrn, rat, xy_r, which, share)

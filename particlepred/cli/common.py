@@ -244,12 +244,13 @@ def _engine_args(p):
 def _check_engine(args):
     """The engine's arguments, before any work: an address without Ray, Ray not installed, a
     cache folder that is a file."""
-    if getattr(args, "ray_address", None) is not None and getattr(args, "engine", "local") != "ray":
-        raise ParticlepredError("--ray-address names a Ray cluster: add --engine ray")
-    if getattr(args, "engine", "local") == "ray":
-        import importlib.util
+    if not hasattr(args, "engine"):
+        return  # a command that does not shard
+    from particlepred.evaluation.engine import RAY_MISSING, Engine
 
-        from particlepred.evaluation.engine import RAY_MISSING
+    Engine(args.workers, args.engine, args.ray_address)  # its own checks, one line each, before any work
+    if args.engine == "ray":
+        import importlib.util
 
         if importlib.util.find_spec("ray") is None:
             raise ParticlepredError(RAY_MISSING)

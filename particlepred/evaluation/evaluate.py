@@ -48,8 +48,6 @@ def situations(batch):
             "pred_before_cross_point": s_pred < 0.0, "pred_past_cross_point": s_pred >= 0.0}
 
 
-
-
 def _futures(scenes, F):
     a, H = scenes.arrays, scenes.n_hist
     return ({r: a[f"{r}_xy"][:, H : H + F] for r in ROLES}, {r: a[f"{r}_xy"][:, H - 1] for r in ROLES},
@@ -84,7 +82,7 @@ def cvae_rows(predictor, scenes, routeset, n_samples=100, seed=0):
     -------
     dict
         ``xy`` (W, N, 2, F, 2), ``routes`` and ``s0`` (W, 2) of the CVAE's samples (roles pred,
-        ego), ``s_now`` (W, 2), ``kf`` (W, 2, F, 2), ``hits`` per method (W, N) and ``es`` per role
+        ego), ``s_now`` (W, 2), ``kf`` and ``cv`` (W, 2, F, 2), ``hits`` per method (W, N) and ``es`` per role
         (W, F); with a calibrated model ``gauss_es`` and ``gauss_in`` per role (W, F).
     """
     F = predictor.n_future
@@ -99,7 +97,7 @@ def cvae_rows(predictor, scenes, routeset, n_samples=100, seed=0):
     cv = {r: constant_velocity(now[r], a[f"{r}_v"][:, H - 1], F) for r in ROLES}
     xy = out["xy"]
     rows = {"xy": xy, "routes": out["routes"], "s0": out["s0"], "s_now": batch.s_now,
-            "kf": np.stack([kf[r] for r in ROLES], 1),
+            "kf": np.stack([kf[r] for r in ROLES], 1), "cv": np.stack([cv[r] for r in ROLES], 1),
             "hits": {"cvae": _hits(xy[:, :, 0], xy[:, :, 1], now, psi0, dims),
                      "cv": _hits(cv["pred"][:, None], cv["ego"][:, None], now, psi0, dims),
                      "kf_ca": _hits(kf["pred"][:, None], kf["ego"][:, None], now, psi0, dims)},
@@ -143,10 +141,9 @@ def cvae_summary(predictor, scenes, parts):
     """
     F = predictor.n_future
     rows = concat_rows(parts)
-    a, H = scenes.arrays, scenes.n_hist
-    gt, now, _, _ = _futures(scenes, F)
+    gt = _futures(scenes, F)[0]
     xy, kf = rows["xy"], {r: rows["kf"][:, j] for j, r in enumerate(ROLES)}
-    cv = {r: constant_velocity(now[r], a[f"{r}_v"][:, H - 1], F)[:, None] for r in ROLES}
+    cv = {r: rows["cv"][:, j][:, None] for j, r in enumerate(ROLES)}
     methods = {"cvae": _method(xy[:, :, 0], xy[:, :, 1], gt, rows["hits"]["cvae"], samples=True),
                "cv": _method(cv["pred"], cv["ego"], gt, rows["hits"]["cv"]),
                "kf_ca": _method(kf["pred"][:, None], kf["ego"][:, None], gt, rows["hits"]["kf_ca"])}

@@ -134,28 +134,28 @@ class RouteSet:
         return {k: v for k, v in self.__dict__.items() if k not in ("_point_cache", "_frames", "packed")}
 
     def project_points(self, xy):
-        """:meth:`project` of points (K, 2), each point's projections kept (up to
+        """:meth:`project` of points (..., 2), each point's projections kept (up to
         :data:`POINT_CACHE` of them): a stream's histories share all but their newest point from
         one model step to the next, so each step projects one new point per vehicle on the R
         routes instead of six. The same numbers as :meth:`project`, which projects each point
         on its own."""
         from particlepred.geometry import _kernels
 
-        xy = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+        xy = np.asarray(xy, dtype=np.float64)
+        flat = np.ascontiguousarray(xy.reshape(-1, 2))
         cache = self._point_cache
-        keys = [pt.tobytes() for pt in xy]
+        keys = [pt.tobytes() for pt in flat]
         rows = [cache.get(key) for key in keys]  # read before a full cache is cleared below
         new = [k for k, row in enumerate(rows) if row is None]
         if new:
-            s, d = _kernels.project_all(*self.packed, xy[new])
+            s, d = _kernels.project_all(*self.packed, flat[new])
             if len(cache) + len(new) > POINT_CACHE:
                 cache.clear()  # a bounded memory: the next steps refill what they need
             for j, k in enumerate(new):
                 rows[k] = cache[keys[k]] = np.stack([s[:, j], d[:, j]], -1)
-        if not rows:
-            return np.zeros((len(self.paths), 0)), np.zeros((len(self.paths), 0))
-        sd = np.stack(rows, 1)  # (R, K, 2)
-        return sd[..., 0], sd[..., 1]
+        sd = np.stack(rows, 1) if rows else np.zeros((len(self.paths), 0, 2))  # (R, K, 2)
+        shape = (len(self.paths),) + xy.shape[:-1]
+        return sd[..., 0].reshape(shape), sd[..., 1].reshape(shape)
 
     def consistent(self, tracks_xy, max_d=CONSISTENT_D_M, margin=END_MARGIN_M):
         """Which routes each trajectory follows.
@@ -173,7 +173,6 @@ class RouteSet:
         """
         xy = np.asarray(tracks_xy, dtype=np.float64)
         s, d = self.project_points(xy)
-        s, d = s.reshape((len(self.paths),) + xy.shape[:-1]), d.reshape((len(self.paths),) + xy.shape[:-1])
         valid = np.isfinite(d)
         L = np.array([p.length for p in self.paths])[:, None, None]
         ok = (np.abs(d) <= max_d) & (s >= -margin) & (s <= L + margin)

@@ -600,7 +600,7 @@ class PredictionFilter:
         lap("mpc_and_density")
         share = float(self.ratio.share)
         n_opt = max(int(round(share * self.n)), 1) if share > 0 else 0
-        xy_r, which, sd_r = m.draw_rational(rat, n_opt, self.rng, frame=True)
+        xy_r, which, sd_r = m.draw_rational(rat, n_opt, self.rng)
         lap("rational_draws")
         logw = m.log_weights(lrn, rat, xy_r, which, share)
         lap("weights")

@@ -255,13 +255,12 @@ class PairModel:
         mix = RationalMixture(w[keep] / w[keep].sum(), dens, [self.routeset.paths[r] for r, k in zip(routes, keep) if k])
         return Rational(opt, p, mix, self.routeset.paths[route], np.array(safety), used)
 
-    def draw_rational(self, rat, n, rng, frame=False):
-        """n rational particles: xy (n, F, 2) and, for the IRL mixture, the route index of each.
-
-        With ``frame``, also their absolute (s, d) (n, F, 2) on the frame route's path
-        (``rat.path``), read from the draw where it was made on that path and NaN where it was
-        made on another route's path (or by the null, in x, y): a caller projects only those of
-        them it keeps (``rat.path.to_frenet``)."""
+    def draw_rational(self, rat, n, rng):
+        """n rational particles: xy (n, F, 2), for the IRL mixture the route index of each (n,),
+        and their absolute (s, d) (n, F, 2) on the frame route's path (``rat.path``), read from
+        the draw where it was made on that path and NaN where it was made on another route's
+        path (or by the null, in x, y): a caller projects only those of them it keeps
+        (``rat.path.to_frenet``)."""
         F = self.n_future
         if n == 0:
             xy, which, sd = np.zeros((0, F, 2)), np.zeros(0, int), np.zeros((0, F, 2))
@@ -271,7 +270,7 @@ class PairModel:
             sd, xy, which, _ = rat.density.sample_sd(n, rng)
             own = np.array([path is rat.path for path in rat.density.paths])[which]
             sd[~own] = np.nan
-        return (xy, which, sd) if frame else (xy, which)
+        return xy, which, sd
 
     def _rational_costs(self, rat, xy_r, which, terms):
         out = np.zeros(len(xy_r))
