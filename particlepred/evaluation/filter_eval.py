@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.evaluation.metrics import coverage90, energy_score, min_ade_fde, rmse_table
+from particlepred.evaluation.shards import concat_rows
 from particlepred.scenes.summary import recorded_gap
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.ratio import FixedRatio
@@ -195,19 +196,19 @@ def filter_summary(parts, seed=0):
     recording in key order (the bootstrap of the evidence gain drawn from ``seed``)."""
     methods = parts[0]["methods"]
     out = {}
-    interacting = np.array([v for p in parts for v in p["interacting"]], bool)
+    interacting = np.array(concat_rows([p["interacting"] for p in parts]), bool)
     for name in methods:
-        rows = {k: [v for p in parts for v in p["rows"][name][k]] for k in parts[0]["rows"][name]}
+        rows = concat_rows([p["rows"][name] for p in parts])
         out[name] = _summary(rows, np.arange(len(rows["gt"])))
         out[name]["interacting"] = _summary(rows, np.flatnonzero(interacting))
     per_pair = {name: {k: v for p in parts for k, v in p["per_pair"][name].items()} for name in methods}
     rng = np.random.default_rng(seed)
     gains = {other: _bootstrap(per_pair["filter"], per_pair[other], rng) for other in methods
              if other != "filter" and "filter" in methods}
-    log_l = {name: [v for p in parts for v in p["log_l"][name]] for name in methods}
+    log_l = concat_rows([p["log_l"] for p in parts])
     out.update(n_pairs=int(sum(p["n_pairs"] for p in parts)), n_windows=int(len(interacting)), evidence_gain=gains,
                log_l=log_l)
-    by_bw = {h: [v for p in parts for v in p["by_bw"][h]] for h in parts[0]["by_bw"]}
+    by_bw = concat_rows([p["by_bw"] for p in parts])
     if by_bw:
         out["log_l_learned_by_bandwidth"] = {str(h): float(np.mean(v)) for h, v in by_bw.items()}
     return out

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.evaluation.metrics import rmse_table, step_errors
+from particlepred.evaluation.shards import concat_rows
 from particlepred.geometry.footprint import overlaps
 from particlepred.geometry.heading import path_heading
 from particlepred.planning.density import RationalDensity
@@ -121,7 +122,7 @@ def mpc_summary(parts):
     for p in parts:
         kept += [dict(ex, window=ex["window"] + offset) for ex in p["examples"]]
         offset += len(p["xy"])
-    rows = {k: [v for p in parts for v in p[k]] for k in parts[0] if isinstance(parts[0][k], list)}
+    rows = concat_rows(parts)  # (its examples are taken above, their windows counted across the parts)
     examples = parts[0]["examples_max"]
     opt_xy, gt = np.array(rows["xy"]), np.array(rows["gt"])
     rmse, std = rmse_table(opt_xy, gt)

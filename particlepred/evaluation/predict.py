@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from particlepred.evaluation.filter_eval import pair_seed
+from particlepred.evaluation.filter_eval import pair_seed, stride_pairs
 from particlepred.evaluation.interpret import case_frames, case_metrics, cover_modes, select_modes, summarise, to_10hz
 from particlepred.evaluation.shards import PREDICT_STREAM, recording_of, shard_seed
 from particlepred.learning.features import kf_prior
@@ -86,7 +86,7 @@ def predict_cases(predictor, cost_model, scenes, routeset, recordings, condition
     from particlepred.evaluation.shards import by_recording, split_pairs
 
     check_selection(selection)
-    pairs = np.unique(scenes.pair_keys(), axis=0)[::pair_stride]
+    pairs = stride_pairs(scenes, pair_stride)
     subs = by_recording(scenes)
     parts = [predict_rows(predictor, cost_model, sub, routeset, recordings[recording_of(sub)], ps, conditional=conditional,
                           n_particles=n_particles, seed=seed, selection=selection, fixed_ratio=fixed_ratio, **filter_kw)
