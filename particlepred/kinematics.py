@@ -139,3 +139,52 @@ def tune_kf(hist_xy, v_first, fut_xy, grid_q=(0.3, 1.0, 3.0, 10.0, 30.0, 100.0),
             if best is None or err < table[(best.q, best.r)]:
                 best = cfg
     return best, table
+
+
+def ctra(state, n_future, dt=0.2):
+    """Constant turn rate and acceleration from KF states: (W, 6) -> positions (W, F, 2).
+
+    The KF-CA extrapolation holds the acceleration *vector* fixed in x, y. On a curve most of
+    that vector is the centripetal v²κ, which turns with the vehicle: held fixed, it bends the
+    extrapolation off the curve by an amount that grows with v²κ. Here the same state is read
+    as a speed v, heading θ, tangential acceleration a = a·v̂ and turn rate ω = (v × a) / v²,
+    and v and θ evolve linearly (the closed form of the CTRA model; its small-ω limit to
+    second order in ω where |ω| < 1e-4 rad/s). A vehicle that would reverse stops instead.
+
+    Examples
+    --------
+    >>> s = np.array([[0.0, 5.0, 0.0, 0.0, 0.0, 5.0]])  # 5 m/s east, 5 m/s² to its left
+    >>> p = ctra(s, 5)  # a circle of radius v²/a = 5 m about (0, 5)
+    >>> bool(np.allclose(np.hypot(p[0, :, 0], p[0, :, 1] - 5.0), 5.0))
+    True
+    """
+    x = np.asarray(state, dtype=np.float64)
+    vel, acc = x[:, [1, 4]], x[:, [2, 5]]
+    v0 = np.hypot(vel[:, 0], vel[:, 1])
+    moving = v0 > 1e-6
+    vs = np.where(moving, v0, 1.0)
+    th0 = np.where(moving, np.arctan2(vel[:, 1], vel[:, 0]), np.arctan2(acc[:, 1], acc[:, 0]))
+    a = np.where(moving, (acc * vel).sum(1) / vs, np.hypot(acc[:, 0], acc[:, 1]))
+    om = np.where(moving, (vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / vs**2, 0.0)
+    T = dt * np.arange(1, n_future + 1)[None]  # (1, F)
+    t_stop = np.where(a < 0, -v0 / np.where(a < 0, a, -1.0), np.inf)[:, None]
+    T = np.minimum(T, t_stop)
+    v0, th0, a, om = (c[:, None] for c in (v0, th0, a, om))
+    small = np.abs(om) < 1e-4
+    w = np.where(small, 1.0, om)
+    th, v = th0 + om * T, v0 + a * T
+    # closed form: ∫ v(t) (cos θ(t), sin θ(t)) dt with v, θ linear in t
+    cx = (v * w * np.sin(th) + a * np.cos(th) - v0 * w * np.sin(th0) - a * np.cos(th0)) / w**2
+    cy = (-v * w * np.cos(th) + a * np.sin(th) + v0 * w * np.cos(th0) - a * np.sin(th0)) / w**2
+    # small ω: the along-heading distance and the first-order sideways drift ω ∫ v t dt
+    along = v0 * T + 0.5 * a * T**2
+    side = om * (0.5 * v0 * T**2 + a * T**3 / 3.0)
+    sx = along * np.cos(th0) - side * np.sin(th0)
+    sy = along * np.sin(th0) + side * np.cos(th0)
+    dx, dy = np.where(small, sx, cx), np.where(small, sy, cy)
+    return np.stack([x[:, [0]] + dx, x[:, [3]] + dy], -1)
+
+
+def kf_ctra(hist_xy, v_first, n_future, cfg=KFConfig()):
+    """:func:`ctra` from the KF's filtered state at the last history point (:func:`kf_state`)."""
+    return ctra(kf_state(hist_xy, v_first, cfg), n_future, cfg.dt)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from particlepred.evaluation.baselines import constant_velocity
-from particlepred.kinematics import KFConfig, _kalman, kf_ca, tune_kf
+from particlepred.kinematics import KFConfig, _kalman, ctra, kf_ca, kf_state, tune_kf
 from particlepred.evaluation.metrics import collision_rate, min_ade_fde, rmse_table
 
 
@@ -64,3 +64,40 @@ def test_collision_rate_counts_overlapping_joint_samples():
     dims = np.array([[4.5, 2.0]])
     rate = collision_rate(pred, np.zeros(1), dims, ego, np.zeros(1), dims)
     assert rate == 0.5
+
+
+def _ctra_by_integration(x, F, dt=0.2, sub=2000):
+    """CTRA by small midpoint steps, a vehicle that would reverse held where it stops."""
+    vel, acc = x[:, [1, 4]], x[:, [2, 5]]
+    v = np.hypot(*vel.T)
+    th = np.arctan2(vel[:, 1], vel[:, 0])
+    a = (acc * vel).sum(1) / v
+    om = (vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / v**2
+    p, out, h = x[:, [0, 3]].copy(), [], dt / sub
+    for k in range(F * sub):
+        vm, tm = np.maximum(v + a * h / 2, 0.0), th + om * h / 2
+        p = p + h * np.where(v > 0, vm, 0.0)[:, None] * np.stack([np.cos(tm), np.sin(tm)], 1)
+        v = np.maximum(v + a * h, 0.0)
+        th = np.where(v > 0, th + om * h, th)
+        if (k + 1) % sub == 0:
+            out.append(p.copy())
+    return np.stack(out, 1)
+
+
+def test_ctra_closed_form_matches_integration():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(200, 6)) * [5, 4, 2, 5, 4, 2]
+    x[:10, [2, 5]] = 0.0  # straight at constant speed
+    x[10:20, [2, 5]] = 0.3 * x[10:20, [1, 4]] + 1e-5 * x[10:20, [4, 1]] * [1, -1]  # |ω| < 1e-4: the series
+    x[20:30, [2, 5]] = -2.0 * x[20:30, [1, 4]]  # braking to a stop within the horizon
+    np.testing.assert_allclose(ctra(x, 15), _ctra_by_integration(x, 15), atol=1e-6)
+
+
+def test_ctra_equals_ca_without_turning_and_is_finite_at_rest():
+    hist = np.stack([np.column_stack([3 * t + 0.5 * t**2, 2 * t]) for t in [0.2 * np.arange(6)]])
+    x = kf_state(hist, np.array([[3.0, 2.0]]))
+    x[:, [2, 5]] = 0.4 * x[:, [1, 4]]  # acceleration along the velocity: no turn
+    np.testing.assert_allclose(ctra(x, 5), x[:, [0, 3]][:, None] + np.arange(1, 6)[None, :, None] * 0.2
+                               * x[:, [1, 4]][:, None] * (1 + 0.5 * 0.4 * 0.2 * np.arange(1, 6))[None, :, None], atol=1e-12)
+    rest = np.zeros((1, 6))
+    assert np.array_equal(ctra(rest, 5), np.zeros((1, 5, 2)))

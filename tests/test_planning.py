@@ -489,8 +489,8 @@ def test_position_loglik_is_the_change_of_variables():
 
 # -- demonstrations from the embedded recording ------------------------------------------------------
 
-@pytest.mark.parametrize("nominal", ["kf", "frenet"])
-def test_both_nominals_reproduce_the_recorded_future(embedded, nominal):
+@pytest.mark.parametrize("nominal", ["kf", "ctra", "frenet"])
+def test_every_nominal_reproduce_the_recorded_future(embedded, nominal):
     rs, scenes = embedded
     w = np.arange(0, scenes.n_windows, 40)
     P, U = problems(scenes, rs, nominal=nominal, kf=KF, windows=w)
@@ -499,6 +499,20 @@ def test_both_nominals_reproduce_the_recorded_future(embedded, nominal):
         _, s, d = rollout(u, p)
         np.testing.assert_allclose(path_xy(p, s, d), scenes.arrays["pred_xy"][k, H:H + F], atol=1e-6)
         assert p.v_des >= p.v0 - 1e-12  # hist_max never undercuts the current speed
+
+
+def test_ctra_nominal_is_the_kf_state_turned_at_constant_rate(embedded):
+    """The "ctra" nominal is the KF state's CTRA extrapolation moved to the path frame: back in
+    x, y it is that extrapolation (to the projection's precision)."""
+    from particlepred.kinematics import kf_ctra
+
+    rs, scenes = embedded
+    w = np.arange(0, scenes.n_windows, 40)
+    P, _ = problems(scenes, rs, nominal="ctra", kf=KF, windows=w, demos=False)
+    H = scenes.n_hist
+    ext = kf_ctra(scenes.arrays["pred_xy"][w, :H], scenes.arrays["pred_v"][w, 0], F, KF)
+    for p, e in zip(P, ext):
+        np.testing.assert_allclose(path_xy(p, p.s_nom, p.d_nom), e, atol=1e-3)
 
 
 def test_bad_problem_settings_are_refused(embedded):

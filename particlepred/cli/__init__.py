@@ -80,7 +80,7 @@ def build_parser():
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--stride", type=_int_at_least(1), default=3, help="use every n-th window (they overlap)")
     p.add_argument("--horizon", type=float, default=1.0, choices=[1.0, 3.0], help="planning horizon, s (default 1)")
-    p.add_argument("--nominal", choices=["kf", "frenet"], default=None,
+    p.add_argument("--nominal", choices=["kf", "ctra", "frenet"], default=None,
                    help="state-keeping future the controls deviate from (default: kf at 1 s, frenet at 3 s)")
     p.add_argument("--v-des", choices=["hist_max", "hist_mean", "current"], default=None,
                    help="the driver's desired speed from its history (default: current at 1 s, hist_max at 3 s)")

@@ -39,7 +39,7 @@ class CostModel:
     theta, scales : array (K,)
     n_steps : int
         Horizon in steps of ``dt``.
-    nominal : {"kf", "frenet"}
+    nominal : {"kf", "ctra", "frenet"}
     kf : KFConfig
         The pred's KF the state and the nominal come from.
     v_des : str

@@ -7,6 +7,12 @@ path's frame. Two nominal (state-keeping) futures are offered:
 
 - ``"kf"``: the KF's own constant-acceleration extrapolation in x, y, projected on the path.
   It is exactly the KF-CA baseline, so a zero deviation loses nothing to the frame.
+- ``"ctra"``: the same KF state extrapolated at constant turn rate and acceleration
+  (:func:`~particlepred.kinematics.ctra`), projected on the path. The KF-CA extrapolation
+  holds the centripetal acceleration fixed in x, y while the vehicle turns away from it; its
+  1 s error on the ring grows with v²κ (a regression of the recorded future's deviation from it
+  on v²κ at t0 explains 19 % of its longitudinal and 12 % of its lateral variance on
+  validation). CTRA from the same state misses by 0.223 m at 1 s against KF-CA's 0.247.
 - ``"frenet"``: constant acceleration along the path and constant lateral speed from the KF
   state. Moving the KF's acceleration to the path frame keeps its tangential part only: the
   normal part is mostly the centripetal v²κ of following the ring (about 3.8 m/s² at 8 m/s on
@@ -25,10 +31,10 @@ from __future__ import annotations
 import numpy as np
 
 from particlepred.geometry.footprint import circle_centres, circle_radius
-from particlepred.kinematics import KFConfig, kf_ca, kf_state
+from particlepred.kinematics import KFConfig, ctra, kf_ca, kf_state
 from particlepred.planning.features import PlanProblem, controls_from_states
 
-NOMINALS = ("kf", "frenet")
+NOMINALS = ("kf", "ctra", "frenet")
 OFFSETS = np.array([-1.0, 0.0, 1.0])  # circle centres along the heading, in units of L/3 (geometry.footprint)
 V_DES_RULES = ("hist_max", "hist_mean", "current")
 
@@ -69,7 +75,7 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
 
     Parameters
     ----------
-    nominal : {"kf", "frenet"}
+    nominal : {"kf", "ctra", "frenet"}
         The state-keeping future the controls deviate from (see the module docstring).
     kf : KFConfig
         The pred's KF (the CVAE's pred prior, ``predictor.kf[0]``).
@@ -101,7 +107,8 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
     dt = scenes.meta.get("criteria", {}).get("dt", 0.2)
     hist = a["pred_xy"][idx, :H]
     x = kf_state(hist, a["pred_v"][idx, 0], kf)
-    ext = kf_ca(hist, a["pred_v"][idx, 0], F, kf) if nominal == "kf" else None
+    ext = (kf_ca(hist, a["pred_v"][idx, 0], F, kf) if nominal == "kf" else
+           ctra(x, F, kf.dt) if nominal == "ctra" else None)
     t = dt * np.arange(1, F + 1)
     probs, out = [], np.full((len(idx), F, 2), np.nan)
     shared = {}  # the footprints and the ego's circles depend on the window and the plan, not the route
@@ -112,7 +119,7 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
         tan, nor = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
         vel, acc = x[k, [1, 4]], x[k, [2, 5]]
         v0 = float(vel @ tan / max(1.0 - kap * d0, 0.2))
-        if nominal == "kf":
+        if ext is not None:
             s_nom, d_nom = path.to_frenet(ext[k])
         else:
             s_nom = s0 + v0 * t + 0.5 * float(acc @ tan) * t**2
