@@ -141,6 +141,11 @@ def tune_kf(hist_xy, v_first, fut_xy, grid_q=(0.3, 1.0, 3.0, 10.0, 30.0, 100.0),
     return best, table
 
 
+MAX_CURVATURE = 0.2
+"""1/m: a car's tightest turning circle is about 5 m in radius (FT's tightest driven curvature,
+the 99th percentile of the pred's KF state on the training windows, is 0.094 1/m)."""
+
+
 def ctra(state, n_future, dt=0.2):
     """Constant turn rate and acceleration from KF states: (W, 6) -> positions (W, F, 2).
 
@@ -148,8 +153,18 @@ def ctra(state, n_future, dt=0.2):
     that vector is the centripetal v²κ, which turns with the vehicle: held fixed, it bends the
     extrapolation off the curve by an amount that grows with v²κ. Here the same state is read
     as a speed v, heading θ, tangential acceleration a = a·v̂ and turn rate ω = (v × a) / v²,
-    and v and θ evolve linearly (the closed form of the CTRA model; its small-ω limit to
-    second order in ω where |ω| < 1e-4 rad/s). A vehicle that would reverse stops instead.
+    and v and θ evolve linearly (the closed form of the CTRA model; where |ω| < 1e-4 rad/s its
+    expansion to first order in ω, an error of O(ω²)). A vehicle that would reverse stops
+    instead. The path's curvature ω / v is capped at :data:`MAX_CURVATURE`: at a crawl the
+    KF's acceleration noise would otherwise read as a turn on the spot. A vehicle at rest takes
+    its heading from its acceleration.
+
+    Parameters
+    ----------
+    state : array (W, 6)
+        (x, vx, ax, y, vy, ay) per row, as :func:`kf_state` gives it.
+    n_future : int
+    dt : float
 
     Examples
     --------
@@ -159,6 +174,8 @@ def ctra(state, n_future, dt=0.2):
     True
     """
     x = np.asarray(state, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 6:
+        raise ValueError(f"ctra: states must have shape (W, 6) as (x, vx, ax, y, vy, ay), got {x.shape}")
     vel, acc = x[:, [1, 4]], x[:, [2, 5]]
     v0 = np.hypot(vel[:, 0], vel[:, 1])
     moving = v0 > 1e-6
@@ -166,6 +183,7 @@ def ctra(state, n_future, dt=0.2):
     th0 = np.where(moving, np.arctan2(vel[:, 1], vel[:, 0]), np.arctan2(acc[:, 1], acc[:, 0]))
     a = np.where(moving, (acc * vel).sum(1) / vs, np.hypot(acc[:, 0], acc[:, 1]))
     om = np.where(moving, (vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / vs**2, 0.0)
+    om = np.clip(om, -MAX_CURVATURE * v0, MAX_CURVATURE * v0)
     T = dt * np.arange(1, n_future + 1)[None]  # (1, F)
     t_stop = np.where(a < 0, -v0 / np.where(a < 0, a, -1.0), np.inf)[:, None]
     T = np.minimum(T, t_stop)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from particlepred.evaluation.baselines import constant_velocity
-from particlepred.kinematics import KFConfig, _kalman, ctra, kf_ca, kf_state, tune_kf
+from particlepred.kinematics import MAX_CURVATURE, KFConfig, _kalman, ctra, kf_ca, kf_state, tune_kf
 from particlepred.evaluation.metrics import collision_rate, min_ade_fde, rmse_table
 
 
@@ -67,12 +67,14 @@ def test_collision_rate_counts_overlapping_joint_samples():
 
 
 def _ctra_by_integration(x, F, dt=0.2, sub=2000):
-    """CTRA by small midpoint steps, a vehicle that would reverse held where it stops."""
+    """CTRA by small midpoint steps, a vehicle that would reverse held where it stops; speed,
+    heading and turn rate read from the state by rotating it into the velocity's frame."""
     vel, acc = x[:, [1, 4]], x[:, [2, 5]]
     v = np.hypot(*vel.T)
     th = np.arctan2(vel[:, 1], vel[:, 0])
-    a = (acc * vel).sum(1) / v
-    om = (vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]) / v**2
+    c, s = np.cos(th), np.sin(th)
+    a = c * acc[:, 0] + s * acc[:, 1]  # along the heading
+    om = np.clip((-s * acc[:, 0] + c * acc[:, 1]) / v, -MAX_CURVATURE * v, MAX_CURVATURE * v)  # sideways / v
     p, out, h = x[:, [0, 3]].copy(), [], dt / sub
     for k in range(F * sub):
         vm, tm = np.maximum(v + a * h / 2, 0.0), th + om * h / 2
@@ -101,3 +103,20 @@ def test_ctra_equals_ca_without_turning_and_is_finite_at_rest():
                                * x[:, [1, 4]][:, None] * (1 + 0.5 * 0.4 * 0.2 * np.arange(1, 6))[None, :, None], atol=1e-12)
     rest = np.zeros((1, 6))
     assert np.array_equal(ctra(rest, 5), np.zeros((1, 5, 2)))
+
+
+def test_ctra_caps_the_curvature_at_a_crawl_and_turns_left_for_a_left_acceleration():
+    # 0.2 m/s with 1 m/s² to the left: uncapped, ω = 5 rad/s would spin it on the spot
+    x = np.array([[0.0, 0.2, 0.0, 0.0, 0.0, 1.0]])
+    p = ctra(x, 5)[0]
+    assert np.all(np.diff(p[:, 0]) > 0) and np.all(p[:, 1] > 0)  # forward, drifting left
+    assert np.allclose(p[-1], [0.2 * np.sin(MAX_CURVATURE * 0.2) / (MAX_CURVATURE * 0.2),
+                               0.2 * (1 - np.cos(MAX_CURVATURE * 0.2)) / (MAX_CURVATURE * 0.2)])
+    # from rest, the acceleration sets the heading: 1 m/s² north-east for 1 s covers 0.5 m
+    r = ctra(np.array([[0.0, 0.0, 0.6, 0.0, 0.0, 0.8]]), 5)[0, -1]
+    assert np.allclose(r, [0.3, 0.4])
+
+
+def test_ctra_refuses_a_misshapen_state():
+    with pytest.raises(ValueError, match=r"\(W, 6\)"):
+        ctra(np.zeros(6), 5)

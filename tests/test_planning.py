@@ -490,7 +490,7 @@ def test_position_loglik_is_the_change_of_variables():
 # -- demonstrations from the embedded recording ------------------------------------------------------
 
 @pytest.mark.parametrize("nominal", ["kf", "ctra", "frenet"])
-def test_every_nominal_reproduce_the_recorded_future(embedded, nominal):
+def test_every_nominal_reproduces_the_recorded_future(embedded, nominal):
     rs, scenes = embedded
     w = np.arange(0, scenes.n_windows, 40)
     P, U = problems(scenes, rs, nominal=nominal, kf=KF, windows=w)
@@ -499,6 +499,15 @@ def test_every_nominal_reproduce_the_recorded_future(embedded, nominal):
         _, s, d = rollout(u, p)
         np.testing.assert_allclose(path_xy(p, s, d), scenes.arrays["pred_xy"][k, H:H + F], atol=1e-6)
         assert p.v_des >= p.v0 - 1e-12  # hist_max never undercuts the current speed
+
+
+def test_cli_offers_every_nominal():
+    from particlepred.cli import build_parser
+    from particlepred.planning.demos import NOMINALS
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    nominal = next(a for a in sub.choices["fit-irl"]._actions if a.dest == "nominal")
+    assert tuple(nominal.choices) == NOMINALS
 
 
 def test_ctra_nominal_is_the_kf_state_turned_at_constant_rate(embedded):
