@@ -3,7 +3,8 @@
 A demonstration is a pred vehicle's recorded future given the ego's recorded future (the IRL
 demonstrations of the paper). The pred's state at t0 is the constant-acceleration Kalman
 filter's over its 1 s history (the CVAE prior's, :mod:`particlepred.kinematics`), moved to its
-path's frame. Two nominal (state-keeping) futures are offered:
+path's frame. Three nominal (state-keeping) futures are offered (the shipped 1 s cost uses
+``"ctra"``, the 3 s one ``"frenet"``):
 
 - ``"kf"``: the KF's own constant-acceleration extrapolation in x, y, projected on the path.
   It is exactly the KF-CA baseline, so a zero deviation loses nothing to the frame.
@@ -20,7 +21,9 @@ path's frame. Two nominal (state-keeping) futures are offered:
 
 On the validation recordings (028–031) the KF-CA extrapolation misses the pred by 0.247 m at
 1 s and 4.53 m at 3 s, the Frenet one by 0.368 m and 2.61 m: the first persists the vehicle's
-own curvature, which is right for 1 s and wrong for 3 s, the second follows the road.
+own curvature, which is right for 1 s and wrong for 3 s, the second follows the road. CTRA
+persists it too: 0.223 m at 1 s, and 4.43 m at 3 s on the 3 s windows with the 3 s cost's KF
+(KF-CA 4.53 m, Frenet 2.61 m there).
 
 The driver's desired speed ``v_des`` is estimated from its history (``"hist_max"``: the
 fastest of its speeds along the path over the 1 s history; ``"current"``: the KF's speed).
