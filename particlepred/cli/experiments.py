@@ -1,5 +1,6 @@
 """The ``ratio-sweep``, ``corner-cases`` and ``rho-study`` subcommands: the paper's experiments
-(:mod:`particlepred.experiments`) from the command line."""
+(:mod:`particlepred.experiments`) from the command line; and ``ego-signal``, how much the ego's
+future explains of the pred's (:mod:`particlepred.experiments.ego_signal`)."""
 
 from __future__ import annotations
 
@@ -118,8 +119,44 @@ def cmd_rho_study(args):
     _outputs(out, args, plot_rho_study)
 
 
+def cmd_ego_signal(args):
+    """Held-out R² of the pred's deviation from its nominal: own state, with the ego, with shuffled egos."""
+    from particlepred.experiments.ego_signal import ego_signal
+    from particlepred.io import scenario_paths, select_files
+    from particlepred.planning.irl import CostModel
+
+    cost = CostModel.load(args.irl)
+    rs = _load_routes(args)
+    _, track_dir = scenario_paths(args.data_dir, args.scenario)
+    train_f, held_f = select_files(track_dir, args.files), select_files(track_dir, args.heldout_files)
+    if set(train_f) & set(held_f):
+        raise ParticlepredError("--files and --heldout-files share recordings: the split must be by recording")
+    try:
+        out = ego_signal(cost, _scenes_for(train_f, rs, cost.n_steps), _scenes_for(held_f, rs, cost.n_steps), rs,
+                         seed=args.seed)
+    except ValueError as exc:
+        raise ParticlepredError(str(exc)) from None
+    out.update(scenario=args.scenario, irl=str(args.irl), train_files=[os.path.basename(f)[:-4] for f in train_f],
+               heldout_files=[os.path.basename(f)[:-4] for f in held_f])
+    print(f"held-out R² of the pred's deviation from its nominal at {out['horizon_s']:g} s "
+          f"({out['n_train']} training, {out['n_heldout']} held-out windows), along / across its path:")
+    for k, label in (("own", "its own state"), ("own_ego", "+ the ego's future"), ("own_shuffled_ego", "+ a shuffled ego's")):
+        print(f"  {label:<20} {out['r2'][k]['s']:7.4f} {out['r2'][k]['d']:7.4f}")
+    if args.json:
+        write_json(out, args.json)
+
+
 def add_parsers(sub, data_args, int_at_least):
     """Register the experiment subcommands on the ``particlepred`` parser."""
+    p = sub.add_parser("ego-signal", help="how much the ego's future explains of the pred's, beyond its own state")
+    data_args(p, files_required=True)
+    p.add_argument("--heldout-files", required=True, help="recordings to score on, none of --files")
+    p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
+                   help="cost file whose nominal and horizon define the deviation (default: models/irl-ft/cost.json)")
+    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+    p.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0, help="the shuffled egos' permutation")
+    p.add_argument("--json", help="write the results here")
+    p.set_defaults(func=cmd_ego_signal)
     for name, func, help_ in (
         ("ratio-sweep", cmd_ratio_sweep, "collision rate of the filter against a fixed r (paper Fig. 6)"),
         ("corner-cases", cmd_corner_cases, "the four constant-speed ego corner cases (paper Sec. IV-B-3)"),
