@@ -129,19 +129,23 @@ def cmd_ego_signal(args):
     rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     train_f, held_f = select_files(track_dir, args.files), select_files(track_dir, args.heldout_files)
-    if set(train_f) & set(held_f):
-        raise ParticlepredError("--files and --heldout-files share recordings: the split must be by recording")
-    try:
-        out = ego_signal(cost, _scenes_for(train_f, rs, cost.n_steps), _scenes_for(held_f, rs, cost.n_steps), rs,
-                         seed=args.seed)
-    except ValueError as exc:
-        raise ParticlepredError(str(exc)) from None
+    shared = sorted(os.path.basename(f)[:-4] for f in set(train_f) & set(held_f))
+    if shared:
+        raise ParticlepredError(f"--files and --heldout-files share {', '.join(shared)}: the split must be by recording")
+    out = ego_signal(cost, _scenes_for(train_f, rs, cost.n_steps), _scenes_for(held_f, rs, cost.n_steps), rs,
+                     seed=args.seed, n_shuffles=args.shuffles)
     out.update(scenario=args.scenario, irl=str(args.irl), train_files=[os.path.basename(f)[:-4] for f in train_f],
                heldout_files=[os.path.basename(f)[:-4] for f in held_f])
     print(f"held-out R² of the pred's deviation from its nominal at {out['horizon_s']:g} s "
           f"({out['n_train']} training, {out['n_heldout']} held-out windows), along / across its path:")
-    for k, label in (("own", "its own state"), ("own_ego", "+ the ego's future"), ("own_shuffled_ego", "+ a shuffled ego's")):
-        print(f"  {label:<20} {out['r2'][k]['s']:7.4f} {out['r2'][k]['d']:7.4f}")
+    r, g = out["r2"], out["gain_ego"]
+    print(f"  {'its own state':<28} {r['own']['s']:7.4f} {r['own']['d']:7.4f}")
+    print(f"  {'+ the ego' + chr(39) + 's future':<28} {r['own_ego']['s']:7.4f} {r['own_ego']['d']:7.4f}   gain over own "
+          f"{g['s']['mean']:+.4f} [{g['s']['ci95'][0]:+.4f}, {g['s']['ci95'][1]:+.4f}] / "
+          f"{g['d']['mean']:+.4f} [{g['d']['ci95'][0]:+.4f}, {g['d']['ci95'][1]:+.4f}]")
+    sh = r["own_shuffled_ego"]
+    print(f"  {'+ a shuffled ego' + chr(39) + 's (mean)':<28} {sh['s']:7.4f} {sh['d']:7.4f}   "
+          f"sd {sh['s_std']:.4f} / {sh['d_std']:.4f}, max {sh['s_max']:.4f} / {sh['d_max']:.4f} over {out['n_shuffles']}")
     if args.json:
         write_json(out, args.json)
 
@@ -154,7 +158,8 @@ def add_parsers(sub, data_args, int_at_least):
     p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
                    help="cost file whose nominal and horizon define the deviation (default: models/irl-ft/cost.json)")
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
-    p.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0, help="the shuffled egos' permutation")
+    p.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0, help="the shuffles and the bootstrap")
+    p.add_argument("--shuffles", type=int_at_least(1, 1000), default=20, help="permutations of the egos (default 20)")
     p.add_argument("--json", help="write the results here")
     p.set_defaults(func=cmd_ego_signal)
     for name, func, help_ in (

@@ -12,17 +12,23 @@ way: the recorded future's deviation from the pred's own state-keeping nominal a
   within 30 m and 3 m of it, and how close; whether it is behind; its mean speed);
 - ``own + shuffled ego``: the same features of another window's ego (a fixed permutation).
 
-fitted on training recordings and scored by R² on held-out ones. Where ``own + ego`` does not
-beat ``own + shuffled ego``, a cost's interaction term has nothing to learn from these pairs at
-this horizon, and a fitted cost cannot beat the shuffled-ego reference of
-:func:`~particlepred.planning.fit.fit_irl` except by chance. (Linear features: a signal no
-linear read of them shows can still exist; this bounds what the cost's own smooth terms see.)
+fitted on training recordings and scored by R² on held-out ones. The shuffle is repeated
+(``n_shuffles`` permutations of the egos within each split) and reported as a mean, spread and
+maximum; the gain of ``own + ego`` over ``own`` carries a 95 % interval from a bootstrap over
+the held-out windows' pairs (a pair's overlapping windows are not independent).
+
+What it can and cannot say: it is a linear read of six summary features of the ego, scored on
+the mean deviation at the horizon only. Where the ego's features add no more than a shuffled
+ego's, the average response of these drivers to the ego that such features describe is absent
+at this horizon; a cost's interaction term could still gain from the spread of the futures or
+from the steps before the horizon, which this check does not score.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from particlepred.errors import DataError
 from particlepred.planning.features import rollout_matrices
 from particlepred.planning.mpc import path_xy
 
@@ -68,9 +74,16 @@ def deviations(problems, controls):
     return np.stack([controls[:, :, 0] @ Bs[-1], controls[:, :, 1] @ Bd[-1]], -1)
 
 
+def _fit(X_train, y_train, X_test):
+    A = np.column_stack([np.ones(len(X_train)), X_train])
+    B = np.column_stack([np.ones(len(X_test)), X_test])
+    coef, *_ = np.linalg.lstsq(A, y_train, rcond=None)
+    return B @ coef
+
+
 def heldout_r2(X_train, y_train, X_test, y_test):
-    """R² on the test rows of the least-squares fit (with an intercept) on the training rows,
-    per column of y; the baseline is the training mean.
+    """R² on the test rows (W, K) of the least-squares fit (with an intercept) on the training
+    rows, per column of y (W, K); the baseline is the training mean.
 
     Examples
     --------
@@ -78,16 +91,24 @@ def heldout_r2(X_train, y_train, X_test, y_test):
     >>> heldout_r2(x, 2 * x + 1, x + 0.5, 2 * (x + 0.5) + 1).round(6).tolist()
     [1.0]
     """
-    A = np.column_stack([np.ones(len(X_train)), X_train])
-    B = np.column_stack([np.ones(len(X_test)), X_test])
-    coef, *_ = np.linalg.lstsq(A, y_train, rcond=None)
-    y_train, y_test = np.atleast_2d(y_train.T).T, np.atleast_2d(y_test.T).T
-    res = y_test - (B @ coef).reshape(y_test.shape)
+    res = y_test - _fit(X_train, y_train, X_test)
     base = y_test - y_train.mean(0)
     return 1.0 - (res**2).sum(0) / (base**2).sum(0)
 
 
-def ego_signal(cost_model, train, heldout, routeset, seed=0):
+MIN_WINDOWS_PER_COEFFICIENT = 5
+
+
+def _windows(cost_model, scenes, routeset):
+    P, U = cost_model.problems(scenes, routeset)
+    ok = np.isfinite(U).all(axis=(1, 2)) if len(P) else np.zeros(0, bool)  # windows whose future the scenes hold
+    P = [p for p, keep in zip(P, ok) if keep]
+    ego = np.array([p.ego_xy for p in P]).reshape(len(P), cost_model.n_steps, 2)
+    pairs = np.unique(scenes.pair_keys()[ok], axis=0, return_inverse=True)[1].ravel() if len(P) else np.zeros(0, int)
+    return P, ego, U[ok], pairs
+
+
+def ego_signal(cost_model, train, heldout, routeset, seed=0, n_shuffles=20, n_boot=1000):
     """The held-out R² table of the module docstring for one cost model's frame and horizon.
 
     Parameters
@@ -98,28 +119,47 @@ def ego_signal(cost_model, train, heldout, routeset, seed=0):
         Windows of other recordings each.
     routeset : RouteSet
     seed : int
-        The shuffled egos' permutation.
+        The shuffles' permutations and the bootstrap's draws.
+    n_shuffles, n_boot : int
 
     Returns
     -------
     dict
-        ``r2`` {"own", "own_ego", "own_shuffled_ego"} each {"s", "d"}; ``n_train``, ``n_heldout``,
-        ``horizon_s``, ``features``.
+        ``r2``: ``own`` and ``own_ego`` {"s", "d"}; ``own_shuffled_ego`` {"s", "d"} of the
+        mean over the shuffles, with ``*_std`` and ``*_max``; ``gain_ego``: ``own_ego`` minus
+        ``own`` {"s", "d"} with ``ci95`` from the pair bootstrap; ``n_train``, ``n_heldout``,
+        ``n_heldout_pairs``, ``n_shuffles``, ``horizon_s``, ``features``.
     """
     rng = np.random.default_rng(seed)
-    parts = {}
-    for name, scenes in (("train", train), ("heldout", heldout)):
-        P, U = cost_model.problems(scenes, routeset)
-        ok = np.isfinite(U).all(axis=(1, 2))  # windows whose future the scenes hold
-        P = [p for p, keep in zip(P, ok) if keep]
-        ego = np.array([p.ego_xy for p in P]).reshape(len(P), cost_model.n_steps, 2)
-        parts[name] = (_own(P), _ego(P, ego), _ego(P, ego[rng.permutation(len(P))]), deviations(P, U[ok]))
-    (o_tr, e_tr, x_tr, y_tr), (o_te, e_te, x_te, y_te) = parts["train"], parts["heldout"]
-    if len(y_tr) <= len(OWN) + len(EGO) + 1 or len(y_te) < 2:
-        raise ValueError(f"too few windows for the regression: {len(y_tr)} training, {len(y_te)} held out")
-    table = {"own": heldout_r2(o_tr, y_tr, o_te, y_te),
-             "own_ego": heldout_r2(np.hstack([o_tr, e_tr]), y_tr, np.hstack([o_te, e_te]), y_te),
-             "own_shuffled_ego": heldout_r2(np.hstack([o_tr, x_tr]), y_tr, np.hstack([o_te, x_te]), y_te)}
-    return {"r2": {k: {"s": float(v[0]), "d": float(v[1])} for k, v in table.items()},
-            "n_train": int(len(y_tr)), "n_heldout": int(len(y_te)), "horizon_s": round(cost_model.n_steps * cost_model.dt, 6),
-            "features": {"own": list(OWN), "ego": list(EGO)}}
+    P_tr, ego_tr, U_tr, _ = _windows(cost_model, train, routeset)
+    P_te, ego_te, U_te, pairs = _windows(cost_model, heldout, routeset)
+    n_coef = len(OWN) + len(EGO) + 1
+    if len(P_tr) < MIN_WINDOWS_PER_COEFFICIENT * n_coef or len(P_te) < MIN_WINDOWS_PER_COEFFICIENT * n_coef:
+        raise DataError(f"ego-signal: too few windows holding a {cost_model.n_steps}-step future for the regression "
+                        f"({len(P_tr)} training, {len(P_te)} held out; at least {MIN_WINDOWS_PER_COEFFICIENT * n_coef} each)")
+    o_tr, o_te, y_tr, y_te = _own(P_tr), _own(P_te), deviations(P_tr, U_tr), deviations(P_te, U_te)
+    e_tr, e_te = _ego(P_tr, ego_tr), _ego(P_te, ego_te)
+    r_own, r_ego = heldout_r2(o_tr, y_tr, o_te, y_te), heldout_r2(np.hstack([o_tr, e_tr]), y_tr, np.hstack([o_te, e_te]), y_te)
+    shuf = np.array([heldout_r2(np.hstack([o_tr, _ego(P_tr, ego_tr[rng.permutation(len(P_tr))])]), y_tr,
+                                np.hstack([o_te, _ego(P_te, ego_te[rng.permutation(len(P_te))])]), y_te)
+                     for _ in range(n_shuffles)])
+    # the gain's interval: squared residuals of both fits per held-out window, resampled by pair
+    sq_own = (y_te - _fit(o_tr, y_tr, o_te)) ** 2
+    sq_ego = (y_te - _fit(np.hstack([o_tr, e_tr]), y_tr, np.hstack([o_te, e_te]))) ** 2
+    sq_base = (y_te - y_tr.mean(0)) ** 2
+    n_pairs = int(pairs.max()) + 1
+    members = [np.flatnonzero(pairs == k) for k in range(n_pairs)]
+    boot = []
+    for _ in range(n_boot):
+        idx = np.concatenate([members[k] for k in rng.integers(0, n_pairs, n_pairs)])
+        boot.append((sq_own[idx].sum(0) - sq_ego[idx].sum(0)) / sq_base[idx].sum(0))
+    lo, hi = np.quantile(np.array(boot), [0.025, 0.975], axis=0)
+    cols = ("s", "d")
+    return {"r2": {"own": dict(zip(cols, map(float, r_own))), "own_ego": dict(zip(cols, map(float, r_ego))),
+                   "own_shuffled_ego": {**dict(zip(cols, map(float, shuf.mean(0)))),
+                                        **{f"{c}_std": float(v) for c, v in zip(cols, shuf.std(0))},
+                                        **{f"{c}_max": float(v) for c, v in zip(cols, shuf.max(0))}}},
+            "gain_ego": {c: {"mean": float(g), "ci95": [float(a), float(b)]}
+                         for c, g, a, b in zip(cols, r_ego - r_own, lo, hi)},
+            "n_train": len(P_tr), "n_heldout": len(P_te), "n_heldout_pairs": n_pairs, "n_shuffles": int(n_shuffles),
+            "horizon_s": round(cost_model.n_steps * cost_model.dt, 6), "features": {"own": list(OWN), "ego": list(EGO)}}
