@@ -1,6 +1,7 @@
 """The ``ratio-sweep``, ``corner-cases`` and ``rho-study`` subcommands: the paper's experiments
-(:mod:`particlepred.experiments`) from the command line; and ``ego-signal``, how much the ego's
-future explains of the pred's (:mod:`particlepred.experiments.ego_signal`)."""
+(:mod:`particlepred.experiments`) from the command line; and ``ego-signal`` and ``surroundings-signal``, how much the ego's future
+and the surrounding vehicles explain of the pair's (:mod:`particlepred.experiments.ego_signal`,
+:mod:`particlepred.experiments.surroundings_signal`)."""
 
 from __future__ import annotations
 
@@ -119,49 +120,90 @@ def cmd_rho_study(args):
     _outputs(out, args, plot_rho_study)
 
 
-def cmd_ego_signal(args):
-    """Held-out R² of the pred's deviation from its nominal: own state, with the ego, with shuffled egos."""
-    from particlepred.experiments.ego_signal import ego_signal
+def _split(args):
+    """The training and held-out recordings of ``--files`` and ``--heldout-files``, refused where they share one."""
     from particlepred.io import scenario_paths, select_files
-    from particlepred.planning.irl import CostModel
 
-    cost = CostModel.load(args.irl)
-    rs = _load_routes(args)
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     train_f, held_f = select_files(track_dir, args.files), select_files(track_dir, args.heldout_files)
     shared = sorted(os.path.basename(f)[:-4] for f in set(train_f) & set(held_f))
     if shared:
         raise ParticlepredError(f"--files and --heldout-files share {', '.join(shared)}: the split must be by recording")
+    return train_f, held_f
+
+
+def _print_signal(res, extra, cols):
+    r, g = res["r2"], res["gain_ego"]
+    print(f"  {'own':<26} {r['own'][cols[0]]:7.4f} {r['own'][cols[1]]:7.4f}")
+    print(f"  {'+ ' + extra:<26} {r['own_ego'][cols[0]]:7.4f} {r['own_ego'][cols[1]]:7.4f}   gain "
+          + " / ".join(f"{g[c]['mean']:+.4f} [{g[c]['ci95'][0]:+.4f}, {g[c]['ci95'][1]:+.4f}]" for c in cols))
+    sh = r["own_shuffled_ego"]
+    print(f"  {'+ shuffled (mean)':<26} {sh[cols[0]]:7.4f} {sh[cols[1]]:7.4f}   sd {sh[cols[0] + '_std']:.4f} / "
+          f"{sh[cols[1] + '_std']:.4f}, max {sh[cols[0] + '_max']:.4f} / {sh[cols[1] + '_max']:.4f}")
+
+
+def _names(files):
+    return [os.path.basename(f)[:-4] for f in files]
+
+
+def cmd_ego_signal(args):
+    """Held-out R² of the pred's deviation from its nominal: own state, with the ego, with shuffled egos."""
+    from particlepred.experiments.ego_signal import ego_signal
+    from particlepred.planning.irl import CostModel
+
+    cost = CostModel.load(args.irl)
+    rs = _load_routes(args)
+    train_f, held_f = _split(args)
     out = ego_signal(cost, _scenes_for(train_f, rs, cost.n_steps), _scenes_for(held_f, rs, cost.n_steps), rs,
                      seed=args.seed, n_shuffles=args.shuffles)
-    out.update(scenario=args.scenario, irl=str(args.irl), train_files=[os.path.basename(f)[:-4] for f in train_f],
-               heldout_files=[os.path.basename(f)[:-4] for f in held_f])
-    print(f"held-out R² of the pred's deviation from its nominal at {out['horizon_s']:g} s "
-          f"({out['n_train']} training, {out['n_heldout']} held-out windows), along / across its path:")
-    r, g = out["r2"], out["gain_ego"]
-    print(f"  {'its own state':<28} {r['own']['s']:7.4f} {r['own']['d']:7.4f}")
-    print(f"  {'+ the ego' + chr(39) + 's future':<28} {r['own_ego']['s']:7.4f} {r['own_ego']['d']:7.4f}   gain over own "
-          f"{g['s']['mean']:+.4f} [{g['s']['ci95'][0]:+.4f}, {g['s']['ci95'][1]:+.4f}] / "
-          f"{g['d']['mean']:+.4f} [{g['d']['ci95'][0]:+.4f}, {g['d']['ci95'][1]:+.4f}]")
-    sh = r["own_shuffled_ego"]
-    print(f"  {'+ a shuffled ego' + chr(39) + 's (mean)':<28} {sh['s']:7.4f} {sh['d']:7.4f}   "
-          f"sd {sh['s_std']:.4f} / {sh['d_std']:.4f}, max {sh['s_max']:.4f} / {sh['d_max']:.4f} over {out['n_shuffles']}")
+    out.update(scenario=args.scenario, irl=str(args.irl), train_files=_names(train_f), heldout_files=_names(held_f))
+    print(f"held-out R² of the pred's deviation from its nominal at {out['horizon_s']:g} s ({out['n_train']} training, "
+          f"{out['n_heldout']} held-out windows, {out['n_shuffles']} shuffles), along / across its path:")
+    _print_signal(out, "the ego's future", ("s", "d"))
+    if args.json:
+        write_json(out, args.json)
+
+
+def cmd_surroundings_signal(args):
+    """Held-out R² of each pair vehicle's deviation from its prior: the pair, with the surroundings, shuffled."""
+    from particlepred.experiments.surroundings_signal import surroundings_signal
+    from particlepred.learning.predictor import CVAEPredictor
+
+    pred = CVAEPredictor.load(args.model)
+    rs = _load_routes(args)
+    train_f, held_f = _split(args)
+    out = surroundings_signal(pred, _scenes_for(train_f, rs, pred.n_future), _scenes_for(held_f, rs, pred.n_future),
+                              seed=args.seed, n_shuffles=args.shuffles)
+    out.update(scenario=args.scenario, model=str(args.model), train_files=_names(train_f), heldout_files=_names(held_f))
+    print(f"held-out R² of each vehicle's deviation from its KF-CA prior at {out['horizon_s']:g} s ({out['n_train']} "
+          f"training, {out['n_heldout']} held-out windows), along / across its heading:")
+    for role in ("pred", "ego"):
+        print(f" {role}:")
+        _print_signal(out[role], "the surroundings", ("along", "across"))
     if args.json:
         write_json(out, args.json)
 
 
 def add_parsers(sub, data_args, int_at_least):
     """Register the experiment subcommands on the ``particlepred`` parser."""
-    p = sub.add_parser("ego-signal", help="how much the ego's future explains of the pred's, beyond its own state")
-    data_args(p, files_required=True)
-    p.add_argument("--heldout-files", required=True, help="recordings to score on, none of --files")
-    p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
-                   help="cost file whose nominal and horizon define the deviation (default: models/irl-ft/cost.json)")
-    p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
-    p.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0, help="the shuffles and the bootstrap")
-    p.add_argument("--shuffles", type=int_at_least(1, 1000), default=20, help="permutations of the egos (default 20)")
-    p.add_argument("--json", help="write the results here")
-    p.set_defaults(func=cmd_ego_signal)
+    for name, func, help_ in (
+            ("ego-signal", cmd_ego_signal, "how much the ego's future explains of the pred's, beyond its own state"),
+            ("surroundings-signal", cmd_surroundings_signal,
+             "how much the surrounding vehicles explain of the pair's future, beyond the pair")):
+        p = sub.add_parser(name, help=help_)
+        data_args(p, files_required=True)
+        p.add_argument("--heldout-files", required=True, help="recordings to score on, none of --files")
+        if name == "ego-signal":
+            p.add_argument("--irl", default=os.fspath(models_dir() / "irl-ft" / "cost.json"),
+                           help="cost file whose nominal and horizon define the deviation (default: models/irl-ft/cost.json)")
+        else:
+            p.add_argument("--model", default=os.fspath(models_dir() / "cvae-ft-1s"),
+                           help="CVAE model whose prior and horizon define the deviation (default: models/cvae-ft-1s)")
+        p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
+        p.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0, help="the shuffles and the bootstrap")
+        p.add_argument("--shuffles", type=int_at_least(1, 1000), default=20, help="permutations (default 20)")
+        p.add_argument("--json", help="write the results here")
+        p.set_defaults(func=func)
     for name, func, help_ in (
         ("ratio-sweep", cmd_ratio_sweep, "collision rate of the filter against a fixed r (paper Fig. 6)"),
         ("corner-cases", cmd_corner_cases, "the four constant-speed ego corner cases (paper Sec. IV-B-3)"),

@@ -99,6 +99,40 @@ def heldout_r2(X_train, y_train, X_test, y_test):
 MIN_WINDOWS_PER_COEFFICIENT = 5
 
 
+def gain_interval(base_tr, extra_tr, y_tr, base_te, extra_te, y_te, groups, rng, n_boot=1000):
+    """95 % interval of the held-out R² gain of (base + extra) over base, per column of y: the
+    test windows' squared residuals under both fits resampled by ``groups`` (W_test,) of
+    0..G−1 (a pair's overlapping windows are not independent)."""
+    sq_base = (y_te - _fit(base_tr, y_tr, base_te)) ** 2
+    sq_full = (y_te - _fit(np.hstack([base_tr, extra_tr]), y_tr, np.hstack([base_te, extra_te]))) ** 2
+    sq_mean = (y_te - y_tr.mean(0)) ** 2
+    G = int(groups.max()) + 1
+    members = [np.flatnonzero(groups == k) for k in range(G)]
+    boot = []
+    for _ in range(n_boot):
+        idx = np.concatenate([members[k] for k in rng.integers(0, G, G)])
+        boot.append((sq_base[idx].sum(0) - sq_full[idx].sum(0)) / sq_mean[idx].sum(0))
+    return np.quantile(np.array(boot), [0.025, 0.975], axis=0)
+
+
+def shuffled_r2(base_tr, y_tr, base_te, y_te, features_tr, features_te, rng, n_shuffles):
+    """Held-out R² (n_shuffles, K) of base + ``features_*(perm)``, the features of permuted windows
+    (a permutation within each split per shuffle)."""
+    return np.array([heldout_r2(np.hstack([base_tr, features_tr(rng.permutation(len(base_tr)))]), y_tr,
+                                np.hstack([base_te, features_te(rng.permutation(len(base_te)))]), y_te)
+                     for _ in range(n_shuffles)])
+
+
+def table(r_base, r_full, shuf, lo, hi, cols):
+    """The result layout shared by the signal checks."""
+    return {"r2": {"own": dict(zip(cols, map(float, r_base))), "own_ego": dict(zip(cols, map(float, r_full))),
+                   "own_shuffled_ego": {**dict(zip(cols, map(float, shuf.mean(0)))),
+                                        **{f"{c}_std": float(v) for c, v in zip(cols, shuf.std(0))},
+                                        **{f"{c}_max": float(v) for c, v in zip(cols, shuf.max(0))}}},
+            "gain_ego": {c: {"mean": float(g), "ci95": [float(a), float(b)]}
+                         for c, g, a, b in zip(cols, r_full - r_base, lo, hi)}}
+
+
 def _windows(cost_model, scenes, routeset):
     P, U = cost_model.problems(scenes, routeset)
     ok = np.isfinite(U).all(axis=(1, 2)) if len(P) else np.zeros(0, bool)  # windows whose future the scenes hold
@@ -140,26 +174,10 @@ def ego_signal(cost_model, train, heldout, routeset, seed=0, n_shuffles=20, n_bo
     o_tr, o_te, y_tr, y_te = _own(P_tr), _own(P_te), deviations(P_tr, U_tr), deviations(P_te, U_te)
     e_tr, e_te = _ego(P_tr, ego_tr), _ego(P_te, ego_te)
     r_own, r_ego = heldout_r2(o_tr, y_tr, o_te, y_te), heldout_r2(np.hstack([o_tr, e_tr]), y_tr, np.hstack([o_te, e_te]), y_te)
-    shuf = np.array([heldout_r2(np.hstack([o_tr, _ego(P_tr, ego_tr[rng.permutation(len(P_tr))])]), y_tr,
-                                np.hstack([o_te, _ego(P_te, ego_te[rng.permutation(len(P_te))])]), y_te)
-                     for _ in range(n_shuffles)])
-    # the gain's interval: squared residuals of both fits per held-out window, resampled by pair
-    sq_own = (y_te - _fit(o_tr, y_tr, o_te)) ** 2
-    sq_ego = (y_te - _fit(np.hstack([o_tr, e_tr]), y_tr, np.hstack([o_te, e_te]))) ** 2
-    sq_base = (y_te - y_tr.mean(0)) ** 2
+    shuf = shuffled_r2(o_tr, y_tr, o_te, y_te, lambda k: _ego(P_tr, ego_tr[k]), lambda k: _ego(P_te, ego_te[k]), rng,
+                       n_shuffles)
+    lo, hi = gain_interval(o_tr, e_tr, y_tr, o_te, e_te, y_te, pairs, rng, n_boot)
     n_pairs = int(pairs.max()) + 1
-    members = [np.flatnonzero(pairs == k) for k in range(n_pairs)]
-    boot = []
-    for _ in range(n_boot):
-        idx = np.concatenate([members[k] for k in rng.integers(0, n_pairs, n_pairs)])
-        boot.append((sq_own[idx].sum(0) - sq_ego[idx].sum(0)) / sq_base[idx].sum(0))
-    lo, hi = np.quantile(np.array(boot), [0.025, 0.975], axis=0)
-    cols = ("s", "d")
-    return {"r2": {"own": dict(zip(cols, map(float, r_own))), "own_ego": dict(zip(cols, map(float, r_ego))),
-                   "own_shuffled_ego": {**dict(zip(cols, map(float, shuf.mean(0)))),
-                                        **{f"{c}_std": float(v) for c, v in zip(cols, shuf.std(0))},
-                                        **{f"{c}_max": float(v) for c, v in zip(cols, shuf.max(0))}}},
-            "gain_ego": {c: {"mean": float(g), "ci95": [float(a), float(b)]}
-                         for c, g, a, b in zip(cols, r_ego - r_own, lo, hi)},
+    return {**table(r_own, r_ego, shuf, lo, hi, ("s", "d")),
             "n_train": len(P_tr), "n_heldout": len(P_te), "n_heldout_pairs": n_pairs, "n_shuffles": int(n_shuffles),
             "horizon_s": round(cost_model.n_steps * cost_model.dt, 6), "features": {"own": list(OWN), "ego": list(EGO)}}
