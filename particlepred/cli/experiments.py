@@ -132,12 +132,12 @@ def _split(args):
     return train_f, held_f
 
 
-def _print_signal(res, extra, cols):
-    r, g = res["r2"], res["gain_ego"]
+def _print_signal(res, name, extra, cols):
+    r, g = res["r2"], res[f"gain_{name}"]
     print(f"  {'own':<26} {r['own'][cols[0]]:7.4f} {r['own'][cols[1]]:7.4f}")
-    print(f"  {'+ ' + extra:<26} {r['own_ego'][cols[0]]:7.4f} {r['own_ego'][cols[1]]:7.4f}   gain "
+    print(f"  {'+ ' + extra:<26} {r['own_' + name][cols[0]]:7.4f} {r['own_' + name][cols[1]]:7.4f}   gain "
           + " / ".join(f"{g[c]['mean']:+.4f} [{g[c]['ci95'][0]:+.4f}, {g[c]['ci95'][1]:+.4f}]" for c in cols))
-    sh = r["own_shuffled_ego"]
+    sh = r[f"own_shuffled_{name}"]
     print(f"  {'+ shuffled (mean)':<26} {sh[cols[0]]:7.4f} {sh[cols[1]]:7.4f}   sd {sh[cols[0] + '_std']:.4f} / "
           f"{sh[cols[1] + '_std']:.4f}, max {sh[cols[0] + '_max']:.4f} / {sh[cols[1] + '_max']:.4f}")
 
@@ -159,7 +159,7 @@ def cmd_ego_signal(args):
     out.update(scenario=args.scenario, irl=str(args.irl), train_files=_names(train_f), heldout_files=_names(held_f))
     print(f"held-out R² of the pred's deviation from its nominal at {out['horizon_s']:g} s ({out['n_train']} training, "
           f"{out['n_heldout']} held-out windows, {out['n_shuffles']} shuffles), along / across its path:")
-    _print_signal(out, "the ego's future", ("s", "d"))
+    _print_signal(out, "ego", "the ego's future", ("s", "d"))
     if args.json:
         write_json(out, args.json)
 
@@ -175,11 +175,12 @@ def cmd_surroundings_signal(args):
     out = surroundings_signal(pred, _scenes_for(train_f, rs, pred.n_future), _scenes_for(held_f, rs, pred.n_future),
                               seed=args.seed, n_shuffles=args.shuffles)
     out.update(scenario=args.scenario, model=str(args.model), train_files=_names(train_f), heldout_files=_names(held_f))
-    print(f"held-out R² of each vehicle's deviation from its KF-CA prior at {out['horizon_s']:g} s ({out['n_train']} "
-          f"training, {out['n_heldout']} held-out windows), along / across its heading:")
+    print(f"held-out R² of each vehicle's deviation from its KF-CA prior at {out['horizon_s']:g} s "
+          f"({out['n_shuffles']} shuffles), along / across its heading:")
     for role in ("pred", "ego"):
-        print(f" {role}:")
-        _print_signal(out[role], "the surroundings", ("along", "across"))
+        print(f" {role} ({out[role]['n_train']} training, {out[role]['n_heldout']} held-out windows, "
+              f"{out[role]['n_heldout_pairs']} pairs):")
+        _print_signal(out[role], "surroundings", "the surroundings", ("along", "across"))
     if args.json:
         write_json(out, args.json)
 

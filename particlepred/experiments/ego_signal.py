@@ -123,14 +123,16 @@ def shuffled_r2(base_tr, y_tr, base_te, y_te, features_tr, features_te, rng, n_s
                      for _ in range(n_shuffles)])
 
 
-def table(r_base, r_full, shuf, lo, hi, cols):
-    """The result layout shared by the signal checks."""
-    return {"r2": {"own": dict(zip(cols, map(float, r_base))), "own_ego": dict(zip(cols, map(float, r_full))),
-                   "own_shuffled_ego": {**dict(zip(cols, map(float, shuf.mean(0)))),
-                                        **{f"{c}_std": float(v) for c, v in zip(cols, shuf.std(0))},
-                                        **{f"{c}_max": float(v) for c, v in zip(cols, shuf.max(0))}}},
-            "gain_ego": {c: {"mean": float(g), "ci95": [float(a), float(b)]}
-                         for c, g, a, b in zip(cols, r_full - r_base, lo, hi)}}
+def table(r_base, r_full, shuf, lo, hi, cols, name="ego"):
+    """The result layout shared by the signal checks: ``r2`` {"own", "own_<name>",
+    "own_shuffled_<name>" (mean, ``*_std``, ``*_max`` over the shuffles)} and ``gain_<name>``
+    (mean and ``ci95``), each per column ``cols``."""
+    return {"r2": {"own": dict(zip(cols, map(float, r_base))), f"own_{name}": dict(zip(cols, map(float, r_full))),
+                   f"own_shuffled_{name}": {**dict(zip(cols, map(float, shuf.mean(0)))),
+                                            **{f"{c}_std": float(v) for c, v in zip(cols, shuf.std(0))},
+                                            **{f"{c}_max": float(v) for c, v in zip(cols, shuf.max(0))}}},
+            f"gain_{name}": {c: {"mean": float(g), "ci95": [float(a), float(b)]}
+                             for c, g, a, b in zip(cols, r_full - r_base, lo, hi)}}
 
 
 def _windows(cost_model, scenes, routeset):

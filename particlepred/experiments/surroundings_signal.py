@@ -6,15 +6,21 @@ worse. Whether there was anything for it to find is a question about the data. T
 the recorded future's deviation from the vehicle's own KF-CA prior (the CVAE's, the model's
 ``kf``) at the horizon, in its heading frame at t0 (along, across), regressed by least squares on
 
-- ``own``: the vehicle's speed and acceleration (along, across) at t0, the other pair member's
-  position in its frame, their distance and the other's speed: what the CVAE sees of the pair;
+- ``own``: summary features of the pair at t0: the vehicle's speed and acceleration (along,
+  across), its yaw rate now and over the history and the centripetal v·ψ̇ (where on the ring it
+  is turning), the other pair member's position in its frame, their distance and the other's
+  speed. The CVAE sees more (the whole histories, its prior, the frame's arc lengths); these are
+  what a linear read can use;
 - ``own + surroundings``: those and the surrounding vehicles at t0 in the same frame (how many
-  within 15 m and 30 m, the nearest as exp(−d / 10 m), the nearest ahead in its lane, its closing
-  speed, the nearest on each side);
+  within 15 m and 30 m, the nearest as exp(−d / 10 m), the nearest ahead in its lane (|across| <
+  1.75 m) and its closing speed, the nearest on each side beyond 1.75 m). The scenes keep at most
+  the 6 vehicles nearest the pair within 30 m (``surr_xy``), so the counts saturate at 6; a
+  vehicle not seen at t0 − 0.2 s has no closing speed (0, as for nobody ahead);
 - ``own + shuffled surroundings``: those features of other windows (20 permutations).
 
 fitted on training recordings and scored by R² on held-out ones, the gain's 95 % interval from
-a bootstrap over the held-out pairs. It is a linear read of summary features of the present
+a bootstrap over the held-out pairs (with the fits held fixed: it covers the held-out sampling
+only). It is a linear read of summary features of the present
 surroundings scored on the mean deviation at the horizon: where it finds nothing, a network may
 still find something nonlinear, but it has a weak case for its extra inputs.
 """
@@ -27,7 +33,8 @@ from particlepred.errors import DataError
 from particlepred.experiments.ego_signal import MIN_WINDOWS_PER_COEFFICIENT, gain_interval, heldout_r2, shuffled_r2, table
 
 ROLES = ("pred", "ego")  # the CVAE's order (learning.features.ROLES)
-OWN = ("speed", "accel_along", "accel_across", "other_along", "other_across", "other_dist", "other_speed")
+OWN = ("speed", "accel_along", "accel_across", "yaw_rate", "yaw_rate_hist", "centripetal", "other_along",
+       "other_across", "other_dist", "other_speed")
 SURR = ("n_15m", "n_30m", "near", "ahead_near", "ahead_closing", "left_near", "right_near")
 LANE_M = 3.5
 
@@ -52,14 +59,19 @@ def targets(scenes, j, n_future, predictor):
 
 
 def own_features(scenes, j, dt=0.2):
-    """OWN per window (W, 7) of role ``j``."""
+    """OWN per window (W, 10) of role ``j``."""
     a, H = scenes.arrays, scenes.n_hist
     me, other = ROLES[j], ROLES[1 - j]
     psi = a[f"{me}_psi"][:, H - 1]
     v = a[f"{me}_v"]
     acc = _to_frame((v[:, H - 1] - v[:, H - 2]) / dt, psi)
     rel = _to_frame(a[f"{other}_xy"][:, H - 1] - a[f"{me}_xy"][:, H - 1], psi)
-    return np.column_stack([np.hypot(*v[:, H - 1].T), acc, rel, np.hypot(*rel.T), np.hypot(*a[f"{other}_v"][:, H - 1].T)])
+    wrap = lambda x: (x + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    yaw = wrap(psi - a[f"{me}_psi"][:, H - 2]) / dt
+    yaw_hist = wrap(psi - a[f"{me}_psi"][:, 0]) / ((H - 1) * dt)
+    speed = np.hypot(*v[:, H - 1].T)
+    return np.column_stack([speed, acc, yaw, yaw_hist, speed * yaw, rel, np.hypot(*rel.T),
+                            np.hypot(*a[f"{other}_v"][:, H - 1].T)])
 
 
 def surroundings_features(scenes, j, dt=0.2):
@@ -80,7 +92,7 @@ def surroundings_features(scenes, j, dt=0.2):
         return np.where(np.isfinite(dk), np.exp(-dk / 10.0), 0.0), k, np.isfinite(dk)
 
     with np.errstate(invalid="ignore"):
-        ahead = (rel[..., 0] > 0) & (np.abs(rel[..., 1]) < LANE_M)
+        ahead = (rel[..., 0] > 0) & (np.abs(rel[..., 1]) < LANE_M / 2)
         left, right = rel[..., 1] > LANE_M / 2, rel[..., 1] < -LANE_M / 2
     near, _, _ = nearest(np.isfinite(dist))
     ahead_near, k, has = nearest(ahead)
@@ -104,9 +116,10 @@ def surroundings_signal(predictor, train, heldout, seed=0, n_shuffles=20, n_boot
     Returns
     -------
     dict
-        Per role (``pred``, ``ego``) the layout of :func:`~particlepred.experiments.ego_signal.ego_signal`
-        (``r2`` with ``own``, ``own_ego`` = with the surroundings and ``own_shuffled_ego``,
-        ``gain_ego``), along and across; ``n_train``, ``n_heldout``, ``horizon_s``, ``features``.
+        Per role (``pred``, ``ego``): ``r2`` with ``own``, ``own_surroundings`` and
+        ``own_shuffled_surroundings``, ``gain_surroundings`` (the layout of
+        :func:`~particlepred.experiments.ego_signal.table`), along and across, and its
+        ``n_train``, ``n_heldout``, ``n_heldout_pairs``; ``horizon_s``, ``features``, ``n_shuffles``.
     """
     rng = np.random.default_rng(seed)
     F = predictor.n_future
@@ -122,14 +135,14 @@ def surroundings_signal(predictor, train, heldout, seed=0, n_shuffles=20, n_boot
             parts.append((o[ok], sx[ok], y[ok], ok))
         (o_tr, s_tr, y_tr, _), (o_te, s_te, y_te, ok_te) = parts
         if len(y_tr) < MIN_WINDOWS_PER_COEFFICIENT * n_coef or len(y_te) < MIN_WINDOWS_PER_COEFFICIENT * n_coef:
-            raise DataError(f"surroundings-signal: too few windows holding a {F}-step future ({len(y_tr)} training, "
-                            f"{len(y_te)} held out; at least {MIN_WINDOWS_PER_COEFFICIENT * n_coef} each)")
+            raise DataError(f"surroundings-signal: too few {role} windows holding a {F}-step future ({len(y_tr)} "
+                            f"training, {len(y_te)} held out; at least {MIN_WINDOWS_PER_COEFFICIENT * n_coef} each)")
         r_own = heldout_r2(o_tr, y_tr, o_te, y_te)
         r_full = heldout_r2(np.hstack([o_tr, s_tr]), y_tr, np.hstack([o_te, s_te]), y_te)
         shuf = shuffled_r2(o_tr, y_tr, o_te, y_te, lambda k: s_tr[k], lambda k: s_te[k], rng, n_shuffles)
         groups = np.unique(pairs[ok_te], return_inverse=True)[1].ravel()
         lo, hi = gain_interval(o_tr, s_tr, y_tr, o_te, s_te, y_te, groups, rng, n_boot)
-        out[role] = table(r_own, r_full, shuf, lo, hi, ("along", "across"))
-        out["n_train"], out["n_heldout"] = int(len(y_tr)), int(len(y_te))
+        out[role] = {**table(r_own, r_full, shuf, lo, hi, ("along", "across"), "surroundings"),
+                     "n_train": int(len(y_tr)), "n_heldout": int(len(y_te)), "n_heldout_pairs": int(groups.max()) + 1}
     out["n_shuffles"] = int(n_shuffles)
     return out
