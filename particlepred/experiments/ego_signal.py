@@ -15,7 +15,8 @@ way: the recorded future's deviation from the pred's own state-keeping nominal a
 fitted on training recordings and scored by R² on held-out ones. The shuffle is repeated
 (``n_shuffles`` permutations of the egos within each split) and reported as a mean, spread and
 maximum; the gain of ``own + ego`` over ``own`` carries a 95 % interval from a bootstrap over
-the held-out windows' pairs (a pair's overlapping windows are not independent).
+the held-out windows' pairs (a pair's overlapping windows are not independent; the fitted
+coefficients are held fixed, so it covers the held-out sampling only).
 
 What it can and cannot say: it is a linear read of six summary features of the ego, scored on
 the mean deviation at the horizon only. Where the ego's features add no more than a shuffled
