@@ -122,11 +122,12 @@ def cmd_rho_study(args):
 
 def _split(args):
     """The training and held-out recordings of ``--files`` and ``--heldout-files``, refused where they share one."""
+    from particlepred.evaluation.interpret import recording_name
     from particlepred.io import scenario_paths, select_files
 
     _, track_dir = scenario_paths(args.data_dir, args.scenario)
     train_f, held_f = select_files(track_dir, args.files), select_files(track_dir, args.heldout_files)
-    shared = sorted(os.path.basename(f)[:-4] for f in set(train_f) & set(held_f))
+    shared = sorted(recording_name(f) for f in set(train_f) & set(held_f))
     if shared:
         raise ParticlepredError(f"--files and --heldout-files share {', '.join(shared)}: the split must be by recording")
     return train_f, held_f
@@ -143,7 +144,9 @@ def _print_signal(res, name, extra, cols):
 
 
 def _names(files):
-    return [os.path.basename(f)[:-4] for f in files]
+    from particlepred.evaluation.interpret import recording_name
+
+    return [recording_name(f) for f in files]
 
 
 def cmd_ego_signal(args):

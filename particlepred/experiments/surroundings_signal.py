@@ -31,25 +31,17 @@ import numpy as np
 
 from particlepred.errors import DataError
 from particlepred.experiments.ego_signal import MIN_WINDOWS_PER_COEFFICIENT, gain_interval, heldout_r2, shuffled_r2, table
-
-ROLES = ("pred", "ego")  # the CVAE's order (learning.features.ROLES)
+from particlepred.learning.features import ROLES, kf_prior
+from particlepred.learning.features import _rot as _to_frame  # vectors into a heading's frame
 OWN = ("speed", "accel_along", "accel_across", "yaw_rate", "yaw_rate_hist", "centripetal", "other_along",
        "other_across", "other_dist", "other_speed")
 SURR = ("n_15m", "n_30m", "near", "ahead_near", "ahead_closing", "left_near", "right_near")
 LANE_M = 3.5
 
 
-def _to_frame(vec, psi):
-    """Vectors (..., 2) into the heading frame of ``psi`` (broadcast over the leading axis)."""
-    c, s = np.cos(psi), np.sin(psi)
-    return np.stack([c * vec[..., 0] + s * vec[..., 1], -s * vec[..., 0] + c * vec[..., 1]], -1)
-
-
 def targets(scenes, j, n_future, predictor):
     """The deviation of role ``j``'s recorded future from its prior at the horizon, (W, 2) in its
     heading frame at t0 (NaN where the scenes hold no future that long)."""
-    from particlepred.learning.features import kf_prior
-
     a, H, role = scenes.arrays, scenes.n_hist, ROLES[j]
     prior = kf_prior(scenes, j, n_future, predictor.kf, predictor.noise_prior)[0]
     if a[f"{role}_xy"].shape[1] < H + n_future:
