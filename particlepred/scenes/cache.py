@@ -28,19 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
+from particlepred._integrity import sha256_file
 from particlepred.errors import ParticlepredError
 from particlepred.scenes.dataset import SceneSet
 
 FORMAT = "particlepred-scene-cache-1"
 _CODE = ("scenes", "geometry", "io")  # the packages whose source decides an extraction
-
-
-def _file_digest(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def routeset_digest(routeset):
@@ -71,7 +64,7 @@ def code_digest():
 def key(recording, routeset, criteria):
     """The entry's name for one recording (a path) under ``routeset`` and ``criteria``."""
     name = os.path.splitext(os.path.basename(os.fspath(recording)))[0]  # the entry records it (and seeds follow it)
-    parts = [FORMAT, name, _file_digest(recording), routeset_digest(routeset),
+    parts = [FORMAT, name, sha256_file(recording), routeset_digest(routeset),
              json.dumps(criteria.as_dict(), sort_keys=True), code_digest()]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
