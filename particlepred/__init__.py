@@ -14,7 +14,7 @@ Layers, lowest first (:data:`LAYERS`): a module imports only from its own layer 
 at module level or inside a function (``tests/test_layering.py``), and only ``particlepred.cli``
 imports the CLI.
 
-0. ``errors``, ``limits``, ``stats``, ``_atomic``, ``_integrity``, ``_interrupt``, ``_numba_cache``, ``_manifest``
+0. ``errors``, ``limits``, ``stats``, ``_atomic``, ``_integrity``, ``_interrupt``, ``_numba_cache``, ``_aot``, ``_manifest``
 1. ``io``: recordings and maps
 2. ``geometry``: paths, frames, footprints
 3. ``kinematics``: the KF baselines
@@ -54,7 +54,7 @@ __all__ = ["DataError", "MapError", "OutputError", "ParticlepredError", "__versi
 
 #: The package's layers, lowest first (see the docstring above); tests/test_layering.py holds them.
 LAYERS = (
-    ("errors", "limits", "stats", "_atomic", "_integrity", "_interrupt", "_numba_cache", "_manifest"),
+    ("errors", "limits", "stats", "_atomic", "_integrity", "_interrupt", "_numba_cache", "_aot", "_manifest"),
     ("io",),
     ("geometry",),
     ("kinematics",),

@@ -1,15 +1,23 @@
 """The numba kernels compile once each (explicit signatures; a fresh install's cold start is
 mostly their compilation), and the code that replaced numpy calls inside them gives numpy's
 answers: bisection for ``np.searchsorted``, one Frenet kernel for single paths, route sets
-and the DTW's candidates, the windowed DTW's Python loop."""
+and the DTW's candidates, the windowed DTW's Python loop.
+
+All of it is about numba's just-in-time dispatchers: where the kernels compiled at install are in
+use (particlepred._aot) this file is skipped here and ``tests/test_aot.py`` runs it in a child
+process with ``PARTICLEPRED_AOT=0``."""
 
 import numpy as np
 import pytest
 from numba.core import event
 from numba.core.registry import CPUDispatcher
 
+from particlepred import _aot
 from particlepred.geometry import _kernels as G
 from particlepred.planning import _kernels as K
+
+pytestmark = pytest.mark.skipif(_aot.module() is not None,
+                                reason="kernels compiled ahead of time: tests/test_aot.py runs this file just in time")
 
 
 def _dispatchers():

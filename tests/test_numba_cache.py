@@ -99,7 +99,8 @@ def test_frenet_on_a_read_only_install_with_a_read_only_home(sandbox):
     _make_read_only(home)
     env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
     env.update(HOME=str(home), PYTHONPATH=str(site), TMPDIR=str(tmp), XDG_CACHE_HOME=str(home / ".cache"),
-               OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+               OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1",
+               PARTICLEPRED_AOT="0")  # the just-in-time path: the kernels compiled at install need no cache
     cmd = prefix + [sys.executable, "-c", FRENET, str(site)]
     for run in ("compiles", "reuses the cache"):
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(sandbox))

@@ -2,8 +2,10 @@
 route posterior.
 
 Imported lazily (first conversion, first DTW) so that ``import particlepred`` never pays
-numba's start-up. ``cache=CACHE`` keeps the compiled code between processes (where no cache
-folder is writable at all, :mod:`particlepred._numba_cache` says to compile uncached).
+numba's start-up. Where ``pip install`` compiled them ahead of time (:mod:`particlepred._aot`)
+numba is not imported at all; elsewhere each ``kernel`` is ``numba.njit`` with ``cache=True``
+(where no cache folder is writable at all, :mod:`particlepred._numba_cache` says to compile
+uncached).
 
 The reference path is a polyline ``P`` (M, 2) with cumulative arc length ``s`` (M,) and a
 heading ``theta`` (M,) sampled at the same vertices (unwrapped, so it interpolates linearly).
@@ -45,24 +47,17 @@ Each of these leaves the results bit-identical to the kernels before them.
 import math
 
 import numpy as np
-from numba import njit, types
 
-from particlepred._numba_cache import cache_for
+from particlepred._aot import kernels_for
 
-# before the first @njit: on a read-only install numba would otherwise refuse cache=True
-CACHE = cache_for(__file__)
-
-_R1 = types.Array(types.float64, 1, "C", readonly=True)
-_R2 = types.Array(types.float64, 2, "C", readonly=True)
-_W1 = types.float64[::1]  # an output (or scratch) array the kernel writes
-_W2 = types.float64[:, ::1]
-_OFF = types.Array(types.int64, 1, "C", readonly=True)  # vertex indices delimiting paths
-_f8, _i8 = types.float64, types.int64
+# compiled ahead of time at install where possible (particlepred._aot), else numba.njit with
+# cache=True, settled before the first kernel (on a read-only install numba would refuse it)
+kernel = kernels_for(__file__)
 
 COARSE = 8
 
 
-@njit((_f8,) * 10, cache=CACHE)
+@kernel("f8", "f8", "f8", "f8", "f8", "f8", "f8", "f8", "f8", "f8")
 def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
     """f(u) and f'(u) on one segment, u in [0, h] measured from its first vertex."""
     w = dth / h if h > 0.0 else 0.0
@@ -77,7 +72,7 @@ def _seg_eval(x, y, p0x, p0y, cx, cy, th0, dth, h, u):
     return f, fp
 
 
-@njit((_R2, _R1, _R1, _i8, _f8, _f8), cache=CACHE)
+@kernel("R2", "R1", "R1", "i8", "f8", "f8")
 def _root_on_segment(P, S, TH, i, x, y):
     """(found, s, d) for the foot point of (x, y) on segment i, if it has one."""
     h = S[i + 1] - S[i]
@@ -110,7 +105,7 @@ def _root_on_segment(P, S, TH, i, x, y):
     return True, S[i] + u, -(x - px) * math.sin(ang) + (y - py) * math.cos(ang)
 
 
-@njit((_R2, _R1, _R1, _f8, _f8), cache=CACHE)
+@kernel("R2", "R1", "R1", "f8", "f8")
 def _project_one(P, S, TH, x, y):
     M = P.shape[0]
     # Coarse-to-fine nearest vertex. Every vertex has a coarse vertex within COARSE // 2
@@ -169,7 +164,7 @@ def _project_one(P, S, TH, x, y):
     return S[k] + rx * tx + ry * ty, -rx * ty + ry * tx
 
 
-@njit((_R2, _R1, _R1, _OFF, _OFF, _R2, _W2, _W2), cache=CACHE)
+@kernel("R2", "R1", "R1", "I1", "I1", "R2", "W2", "W2")
 def _frenet_into(P, S, TH, lo, hi, xy, s, d):
     """Write the s and d of the (K, 2) points ``xy`` on R paths into row r of ``s`` and ``d``
     (R, K); path r is the vertices ``lo[r]:hi[r]`` of ``P``, ``S``, ``TH``.
@@ -200,7 +195,7 @@ def to_frenet(P, S, TH, xy):
     return s[0], d[0]
 
 
-@njit((_R1, _f8), cache=CACHE)
+@kernel("R1", "f8")
 def _bisect_right(S, v):
     """``np.searchsorted(S, v, side="right")`` for sorted ``S``, NaN ordered last."""
     lo = 0
@@ -214,7 +209,7 @@ def _bisect_right(S, v):
     return lo
 
 
-@njit((_R2, _R1, _R1, _R1, _R1, _W2, _W1), cache=CACHE)
+@kernel("R2", "R1", "R1", "R1", "R1", "W2", "W1")
 def _cartesian_into(P, S, TH, s, d, out, head):
     K = s.shape[0]
     M = P.shape[0]
@@ -255,7 +250,7 @@ def to_cartesian(P, S, TH, s, d):
     return out, head
 
 
-@njit((_R2, _R2, _W1, _W1), cache=CACHE)
+@kernel("R2", "R2", "W1", "W1")
 def _dtw_into(q, r, prev, cur):
     """:func:`subsequence_dtw` with scratch rows ``prev`` and ``cur`` (at least m long)."""
     n = q.shape[0]

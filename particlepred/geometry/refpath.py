@@ -12,7 +12,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
+
+
+def _gaussian_filter1d(*args, **kw):
+    """scipy.ndimage's, imported on first use: scipy.ndimage takes ~0.4 s to import, and only
+    building a path smooths one (loading a route set does not)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    return gaussian_filter1d(*args, **kw)
+
 
 DS = 0.5
 """Vertex spacing of reference paths, in metres."""
@@ -67,7 +75,7 @@ def smooth_polyline(xy, sigma_m=2.0, ds=DS):
     head = xy[0] - k[::-1] * (xy[1] - xy[0])
     tail = xy[-1] + k * (xy[-1] - xy[-2])
     ext = np.vstack([head, xy, tail])
-    sm = gaussian_filter1d(ext, sigma_m / ds, axis=0, mode="nearest")[pad:-pad]
+    sm = _gaussian_filter1d(ext, sigma_m / ds, axis=0, mode="nearest")[pad:-pad]
     return resample_polyline(sm, ds)
 
 
@@ -98,9 +106,9 @@ def limit_curvature(xy, kappa_max=KAPPA_MAX, ds=DS, max_iter=60):
         if not bad.any():
             break
         w = np.convolve(bad.astype(float), np.ones(2 * reach + 1), mode="same") > 0
-        w = gaussian_filter1d(w.astype(float), reach / 2.0)
+        w = _gaussian_filter1d(w.astype(float), reach / 2.0)
         w[[0, -1]] = 0.0  # keep the end points where the map puts them
-        sm = gaussian_filter1d(xy, 1.0 / ds, axis=0, mode="nearest")
+        sm = _gaussian_filter1d(xy, 1.0 / ds, axis=0, mode="nearest")
         xy = resample_polyline((1 - w[:, None]) * xy + w[:, None] * sm, ds)
     return xy
 

@@ -22,12 +22,12 @@ are given per step. Two features come from the same pass over the 3 × 3 circle 
 import math
 
 import numpy as np
-from numba import njit, types
 
-from particlepred._numba_cache import cache_for
+from particlepred._aot import kernels_for
 
-# before the first @njit: on a read-only install numba would otherwise refuse cache=True
-CACHE = cache_for(__file__)
+# compiled ahead of time at install where possible (particlepred._aot), else numba.njit with
+# cache=True, settled before the first kernel
+kernel = kernels_for(__file__)
 
 # What keeps the first call cheap on a fresh install, as in particlepred.geometry._kernels: one
 # explicit signature per kernel, so each compiles once, when this module is imported (lazily,
@@ -35,18 +35,14 @@ CACHE = cache_for(__file__)
 # read-only, which writable arrays convert to (the path's arrays are read-only, the rollout's
 # are not). And no allocation, min(), max() or np.searchsorted inside a kernel, each of which
 # compiles an implementation of its own (an np.zeros per dimension): the public functions
-# allocate the outputs with numpy and call the ``_..._into`` kernels.
-_R1 = types.Array(types.float64, 1, "C", readonly=True)
-_R2 = types.Array(types.float64, 2, "C", readonly=True)
-_R3 = types.Array(types.float64, 3, "C", readonly=True)
-_W1, _W2, _W3, _W4 = types.float64[::1], types.float64[:, ::1], types.float64[:, :, ::1], types.float64[:, :, :, ::1]
-_f8 = types.float64
+# allocate the outputs with numpy and call the ``_..._into`` kernels. Signature codes as in
+# particlepred._aot ("R2": read-only float64 2-D, "W1": writable float64 1-D, "f8": a float).
 
 
 EPS = 0.05  # m, the smoothing of the penetration depth
 
 
-@njit((_f8, _f8), cache=CACHE)
+@kernel("f8", "f8")
 def _pair_terms(gap, gap_scale):
     """(φ, ∂φ/∂γ, ∂²φ/∂γ²) of the interaction and of the collision feature for one gap γ."""
     f = math.exp(-gap / gap_scale)
@@ -62,7 +58,7 @@ def _pair_terms(gap, gap_scale):
     return f, -f / gap_scale, f / (gap_scale * gap_scale), b * b, -2.0 * b * sg, 2.0 * sg * sg + 2.0 * b * sg * (1.0 - sg) / EPS
 
 
-@njit((_R1, _f8), cache=CACHE)
+@kernel("R1", "f8")
 def _segment(S, v):
     """The path segment of arc length ``v``: ``np.searchsorted(S, v) - 1`` clipped to
     [0, M - 2], by bisection (numpy's generic searchsorted costs more to compile than it
@@ -96,7 +92,7 @@ def interaction_derivs(s, d, S, P, TH, offsets, ego, r_sum, gap_scale):
     return phi, g, h
 
 
-@njit((_R1, _R1, _R1, _R2, _R1, _R1, _R3, _f8, _f8, _W2, _W3, _W4), cache=CACHE)
+@kernel("R1", "R1", "R1", "R2", "R1", "R1", "R3", "f8", "f8", "W2", "W3", "W4")
 def _derivs_into(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, phi, g, h):
     """Add :func:`interaction_derivs`'s values, gradients and Hessians into ``phi``, ``g``, ``h``."""
     F = s.shape[0]
@@ -157,7 +153,7 @@ def interaction_values(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff=-1
     return out
 
 
-@njit((_R2, _R2, _R1, _R2, _R1, _R1, _R3, _f8, _f8, _f8, _W2, _W2, _W1), cache=CACHE)
+@kernel("R2", "R2", "R1", "R2", "R1", "R1", "R3", "f8", "f8", "f8", "W2", "W2", "W1")
 def _values_into(s, d, S, P, TH, offsets, ego, r_sum, gap_scale, cutoff, out, ec, reach_e):
     """Add :func:`interaction_values` into ``out`` (N, 2); ``ec`` (F, 2) and ``reach_e`` (F,):
     zeroed scratch for the ego's centre and reach per step."""

@@ -89,9 +89,11 @@ class RegimePosterior(GridSummary):
         # each cell's prior mass from the Beta's CDF: its density is infinite at 0 or 1 when
         # a or b < 1, which a density read at the cell centres would miss
         edges = np.linspace(0.0, 1.0, n_grid + 1)
-        from scipy.stats import beta as beta_dist  # here, not at import: scipy.stats takes ~1 s to load
+        # the Beta's CDF is the regularised incomplete beta function: scipy.special's, the same
+        # values as scipy.stats.beta.cdf without importing scipy.stats (~0.8 s at a cold start)
+        from scipy.special import betainc
 
-        prior = np.diff(beta_dist.cdf(edges, rho0 * concentration, (1 - rho0) * concentration))
+        prior = np.diff(betainc(rho0 * concentration, (1 - rho0) * concentration, edges))
         self.prior_rho = prior / prior.sum()
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
         self.reset()

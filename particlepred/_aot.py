@@ -1,0 +1,163 @@
+"""The numba kernels compiled ahead of time, at install, so that a fresh process compiles nothing.
+
+The kernels of :mod:`particlepred.geometry._kernels` and :mod:`particlepred.planning._kernels`
+are plain Python under numba's ``nopython`` rules, each with one explicit signature. Compiled
+just in time they cost a fresh install about 5 s of its first step (numba compiles every kernel
+once per process until its cache is written), most of a cold start. ``pip install`` therefore
+also compiles them with ``numba.pycc`` into one extension module, ``particlepred._aot_kernels``
+(``setup.py``, which exports :data:`EXPORTS` and ``_source_digest``); where that module is importable and was built from the kernels' current source,
+the kernel modules use it, and neither numba nor LLVM is imported.
+
+Elsewhere, and always with ``PARTICLEPRED_AOT=0``, the kernels are ``numba.njit`` as before:
+a build without a C compiler, a kernel source edited after the install (the module records
+the SHA-256 of the two kernel files it was built from), a NumPy the module's ABI does not fit.
+The two paths run the same LLVM code, so their results are bit-identical
+(``tests/test_aot.py``).
+
+An ahead-of-time function checks nothing about its arguments (a float32 array where float64
+is declared reads garbage or crashes the interpreter), so each exported kernel is wrapped in a
+check of every argument against its signature that raises ``TypeError`` as numba's dispatcher
+would; it costs about a microsecond an argument.
+
+Signatures are written as codes (``"R2"``: a C-contiguous read-only float64 2-D array; ``"W1"``:
+a writable one; ``"I1"``: read-only int64 1-D; ``"f8"``, ``"i8"``: scalars) so that this module
+and the kernel modules import numba only when they compile.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import operator
+import os
+from pathlib import Path
+
+import numpy as np
+
+MODULE = "particlepred._aot_kernels"
+_HERE = Path(__file__).resolve().parent
+KERNEL_FILES = (_HERE / "geometry" / "_kernels.py", _HERE / "planning" / "_kernels.py")
+# the exported entry points (the kernels Python calls); the others are helpers they inline
+EXPORTS = {"particlepred.geometry._kernels": ("_frenet_into", "_cartesian_into", "_dtw_into"),
+           "particlepred.planning._kernels": ("_derivs_into", "_values_into")}
+
+_STATE = {}
+
+
+def source_digest():
+    """The first 7 bytes of the SHA-256 of the kernel files, as an int (it fits an int64)."""
+    h = hashlib.sha256()
+    for f in KERNEL_FILES:
+        h.update(f.read_bytes())
+    return int.from_bytes(h.digest()[:7], "big")
+
+
+def module():
+    """The compiled module, or None where the kernels must be compiled just in time."""
+    if "module" not in _STATE:
+        _STATE["module"] = _load()
+    return _STATE["module"]
+
+
+def _load():
+    if os.environ.get("PARTICLEPRED_AOT", "1").strip() == "0":
+        return None
+    try:
+        from particlepred import _aot_kernels as mod
+    except ImportError:  # not built (no compiler at install), or an ABI the NumPy here refuses
+        return None
+    try:
+        if int(mod._source_digest()) != source_digest():
+            return None  # built from other kernel source: the source wins
+    except (AttributeError, OSError, TypeError, ValueError):
+        return None
+    return mod
+
+
+def numba_types(codes):
+    """The numba types of signature codes (imports numba)."""
+    from numba import types
+
+    table = {"R1": types.Array(types.float64, 1, "C", readonly=True),
+             "R2": types.Array(types.float64, 2, "C", readonly=True),
+             "R3": types.Array(types.float64, 3, "C", readonly=True),
+             "I1": types.Array(types.int64, 1, "C", readonly=True),
+             "W1": types.float64[::1], "W2": types.float64[:, ::1], "W3": types.float64[:, :, ::1],
+             "W4": types.float64[:, :, :, ::1], "f8": types.float64, "i8": types.int64}
+    return tuple(table[c] for c in codes)
+
+
+def _array_check(code):
+    ndim, writable = int(code[1]), code[0] == "W"
+    dtype = np.dtype(np.int64 if code[0] == "I" else np.float64)
+
+    def check(a, where):
+        if not (isinstance(a, np.ndarray) and a.dtype == dtype and a.ndim == ndim and a.flags.c_contiguous
+                and (a.flags.writeable or not writable)):
+            got = (f"{'read-only ' if isinstance(a, np.ndarray) and not a.flags.writeable else ''}"
+                   f"{a.dtype}[{a.ndim}-D, {'C' if a.flags.c_contiguous else 'strided'}]"
+                   if isinstance(a, np.ndarray) else type(a).__name__)
+            raise TypeError(f"{where}: expected a C-contiguous {'writable ' if writable else ''}{dtype} array "
+                            f"of {ndim} dimension(s), got {got}")
+        return a
+    return check
+
+
+def _scalar_check(code):
+    conv = float if code == "f8" else operator.index
+
+    def check(a, where):
+        if isinstance(a, np.ndarray) and a.ndim:
+            raise TypeError(f"{where}: expected a scalar, got an array of shape {a.shape}")
+        try:
+            return conv(a)
+        except TypeError:
+            raise TypeError(f"{where}: expected {'a float' if code == 'f8' else 'an integer'}, "
+                            f"got {type(a).__name__}") from None
+    return check
+
+
+def guarded(compiled, fn, codes):
+    """``compiled`` (an ahead-of-time function) behind a check of its arguments against ``codes``."""
+    checks = [_scalar_check(c) if c in ("f8", "i8") else _array_check(c) for c in codes]
+    name = fn.__name__
+
+    def call(*args):
+        if len(args) != len(checks):
+            raise TypeError(f"{name}: takes {len(checks)} arguments, got {len(args)}")
+        return compiled(*[chk(a, f"{name} argument {i}") for i, (chk, a) in enumerate(zip(checks, args))])
+
+    call.__name__, call.__qualname__, call.__doc__, call.__module__ = name, fn.__qualname__, fn.__doc__, fn.__module__
+    call.py_func, call.codes, call.ahead_of_time = fn, tuple(codes), True
+    return call
+
+
+def kernels_for(module_file):
+    """The ``kernel(*codes)`` decorator of one kernel module (``module_file``: its ``__file__``).
+
+    A decorated function is, where the compiled module is in use, that module's function behind
+    :func:`guarded` if it is an entry point, else the plain Python function (only compiled code
+    calls the helpers); elsewhere ``numba.njit(signature, cache=...)``, compiled as it is
+    decorated. The decorated function keeps its codes as ``.codes`` either way.
+    """
+    def kernel(*codes):
+        def deco(fn):
+            mod = module()
+            if mod is not None:
+                if fn.__name__ in EXPORTS.get(fn.__module__, ()):
+                    return guarded(getattr(mod, fn.__name__), fn, codes)
+                fn.codes = tuple(codes)
+                return fn
+            from numba import njit
+
+            if "cache" not in _STATE:
+                _STATE["cache"] = {}
+            if module_file not in _STATE["cache"]:
+                # before the first @njit: on a read-only install numba would otherwise refuse cache=True
+                from particlepred._numba_cache import cache_for
+
+                _STATE["cache"][module_file] = os.environ.get("PARTICLEPRED_AOT_BUILD") != "1" and cache_for(module_file)
+            out = njit(numba_types(codes), cache=_STATE["cache"][module_file])(fn)
+            out.codes = tuple(codes)
+            return out
+        return deco
+    return kernel
