@@ -276,6 +276,32 @@ def test_stream_closed_loop_tells_the_hypotheses_apart(tmp_path):
     assert last["rational"] > 0.6 and last["learned"] < 0.05
 
 
+def test_stream_separation_leaves_the_stream_as_it_was(tmp_path):
+    """--separation N: each step after the first carries the log-likelihood ratios of N draws from
+    each hypothesis of the prediction it was scored under; its own generator leaves the stream's
+    numbers bit for bit as without it. Under the clean-track model the hypotheses are apart:
+    a draw's own density wins more often than not."""
+    from particlepred.resources import models_dir
+
+    base = ["stream", "--data-dir", str(data_dir()), "--files", "033", "--model", str(models_dir() / "cvae-ft-1s-clean"),
+            "--irl", str(models_dir() / "irl-ft" / "cost.json"), "--n-particles", "100", "--pred-follows", "rational"]
+    runs = {}
+    for sep in ("0", "300"):
+        js = tmp_path / f"s{sep}.json"
+        assert main(base + ["--separation", sep, "--json", str(js)]) == 0
+        runs[sep] = json.loads(js.read_text())["steps"]
+    plain, with_sep = runs["0"], runs["300"]
+    assert all("separation" not in s for s in plain) and "separation" not in with_sep[0]
+    assert all("separation" in s for s in with_sep[1:])
+    for a, b in zip(plain, with_sep):
+        assert a["log_l"] == b["log_l"] and a["p_rational_now"] == b["p_rational_now"]
+    for h in ("rational", "learned"):
+        q = [s["separation"][h] for s in with_sep[1:]]
+        assert all(x["q10"] <= x["median"] <= x["q90"] and 0 <= x["p_own_wins"] <= 1 for x in q)
+        assert np.mean([x["p_own_wins"] for x in q]) > 0.5
+    assert main(base + ["--separation", "-1"]) == 2
+
+
 def test_evaluate_under_tracker_noise_and_its_refusals(tmp_path):
     from particlepred.resources import models_dir
 

@@ -145,6 +145,9 @@ def build_parser():
                    help="closed loop: draw the pred's next observed position from this hypothesis")
     p.add_argument("--switch-every", type=_int_at_least(1), default=10,
                    help="with --pred-follows switch: steps per hypothesis, starting rational")
+    p.add_argument("--separation", type=_int_at_least(0, 100000), default=0,
+                   help="also report, per step, the log-likelihood ratio of N draws from each hypothesis "
+                        "(its median and mean: how well the observation can tell them apart); 0: off")
     p.set_defaults(func=cmd_stream)
 
     p = sub.add_parser("fit-regime", help="fit rho0, the switching rate and the densities' widths on validation streams")

@@ -9,13 +9,17 @@ from particlepred.errors import ParticlepredError
 
 
 def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, quiet=False, forgetting=0.0,
-                 rho0=None, switch_rate=None, follows="recorded", switch_every=10, concentration=None, **filter_kw):
+                 rho0=None, switch_rate=None, follows="recorded", switch_every=10, concentration=None, separation=0,
+                 **filter_kw):
     """Run the filter along one pair of ``scenes`` (default: the longest stream); ``filter_kw``
     go to :class:`~particlepred.smc.filter.PredictionFilter`. With ``follows`` other than
     ``"recorded"`` the pred's observed positions after the first window are drawn from the named
     hypothesis of the filter's own last prediction (the ego stays as recorded). ``cost`` is the
-    :class:`~particlepred.planning.costmodel.CostModel`."""
-    from particlepred.experiments.streams import stream_pair
+    :class:`~particlepred.planning.costmodel.CostModel`. With ``separation`` > 0 each step also
+    reports how well its next observation can tell the hypotheses apart
+    (:func:`~particlepred.experiments.streams.separation` on that many draws each, from a
+    generator of its own, so the stream is the same with or without it)."""
+    from particlepred.experiments.streams import separation as separation_of, stream_pair
     from particlepred.smc.filter import PredictionFilter
     from particlepred.smc.regime import RegimePosterior, pretrained_settings
 
@@ -32,9 +36,16 @@ def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, qu
     d = pretrained_settings(pred.n_future, filter_kw.get("rational", "irl"))
     ratio = RegimePosterior.from_settings(d, rho0, switch_rate, concentration, forgetting=forgetting)
     f = PredictionFilter(pred, cost, rs, n_particles=n_particles, seed=seed, ratio=ratio, **filter_kw)
-    results, who = stream_pair(f, scenes, ws, follows, switch_every, np.random.default_rng(seed + 1))
+    seps = {}
+    if separation:
+        sep_rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5E9]))
+
+        def after_step(filt, k):
+            seps[k] = separation_of(filt._previous, separation, sep_rng, floor_m=filt.model.obs_floor_m)
+    results, who = stream_pair(f, scenes, ws, follows, switch_every, np.random.default_rng(seed + 1),
+                               after_step=after_step if separation else None)
     steps = []
-    for w, r, h in zip(ws, results, who):
+    for k, (w, r, h) in enumerate(zip(ws, results, who)):
         step = {"t": round(float(scenes.t0[w] - scenes.t0[ws[0]]) * 0.1, 6), "rho_mean": r.rho_mean,
                 "rho_ci90": list(r.rho_ci90), "p_rational_now": r.p_rational_now, "r": r.r, "n_s": r.n_s,
                 "n_opt": r.n_opt, "rational_share": r.rational_share, "ess": r.ess,
@@ -42,11 +53,15 @@ def _stream_pair(scenes, rs, pred, cost, pair=None, n_particles=1000, seed=0, qu
                 "log_l": [None if not np.isfinite(v) else float(v) for v in r.log_l]}
         if follows != "recorded":
             step["follows"] = h
+        if k - 1 in seps:  # the separation of the prediction this step's observation was scored under
+            step["separation"] = seps[k - 1]
         steps.append(step)
         if not quiet:
             print(f"  t={step['t']:4.1f} s  rho {r.rho_mean:.3f} [{r.rho_ci90[0]:.3f}, {r.rho_ci90[1]:.3f}]  "
                   f"P(R now) {r.p_rational_now:.3f}  N_s {r.n_s:4d}  N_R {r.n_opt:4d}  ESS {r.ess:7.1f}  "
-                  f"collision {r.collision_rate:.3f}" + (f"  follows {h}" if h else ""))
+                  f"collision {r.collision_rate:.3f}" + (f"  follows {h}" if h else "")
+                  + ("  separation R {rational[median]:+.2f} ({rational[mean]:+.2f}), L {learned[median]:+.2f} "
+                     "({learned[mean]:+.2f})".format(**step["separation"]) if "separation" in step else ""))
     posts = [r.rho_posterior for r in results]
     out = {"file": scenes.meta["files"][int(chosen[0])], "ego_id": int(chosen[1]), "pred_id": int(chosen[2]),
            "rho0": ratio.rho0, "switch_rate": ratio.switch_rate, "concentration": ratio.concentration,
@@ -71,7 +86,7 @@ def cmd_stream(args):
     pair = parse_pair(args.pair) if args.pair else None
     out, posts = _stream_pair(scenes, rs, pred, cost, pair, args.n_particles, args.seed, forgetting=args.forgetting,
                               rho0=args.rho0, switch_rate=args.switch_rate, concentration=args.concentration,
-                              follows=args.pred_follows,
+                              follows=args.pred_follows, separation=args.separation,
                               switch_every=args.switch_every, obs_sigma_m=args.obs_sigma, weighting=args.weighting)
     out.update(scenario=args.scenario, forgetting=args.forgetting, obs_sigma_m=args.obs_sigma, weighting=args.weighting)
     if args.json:

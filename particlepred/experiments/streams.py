@@ -22,14 +22,65 @@ def hypothesis_at(follows, k, every):
     return follows
 
 
+def draws(densities, hypothesis, n, rng):
+    """n positions (n, 2) at the first predicted step drawn from the component ``hypothesis`` of
+    a prediction's (rational, learned) densities: the rational mixture's own sampler (bounds
+    applied), or a kernel of the learned density (a sample by its weight, plus the kernel's
+    spread)."""
+    rat, lrn = densities
+    if hypothesis == "rational":
+        draw = rat.sample(n, rng)
+        return (draw[0] if isinstance(draw, tuple) else draw)[:, 0]
+    k = rng.choice(len(lrn.weights), size=n, p=lrn.weights)
+    return lrn.xy[k, 0] + lrn.bandwidth_m * rng.standard_normal((n, 2))
+
+
 def draw_next(filt, hypothesis, rng):
     """The pred's next position drawn from the last prediction's component ``hypothesis``."""
-    rat, lrn = filt._previous
-    if hypothesis == "rational":
-        draw = rat.sample(1, rng)
-        return (draw[0] if isinstance(draw, tuple) else draw)[0, 0]
-    k = rng.choice(len(lrn.weights), p=lrn.weights)
-    return lrn.xy[k, 0] + lrn.bandwidth_m * rng.standard_normal(2)
+    return draws(filt._previous, hypothesis, 1, rng)[0]
+
+
+def separation(densities, n, rng, obs_cov=None, floor_m=0.0):
+    """How well the next observation can tell the two hypotheses apart.
+
+    For ``n`` draws of the next observed position from each hypothesis (:func:`draws`, plus
+    observation noise of covariance floor² I + ``obs_cov``), the log-likelihood ratio
+    log p_own − log p_other, each density scored as the filter scores an observation. Its mean
+    is a Monte Carlo estimate of the Kullback–Leibler divergence, the evidence an observation
+    from that hypothesis brings on average; its median is what a typical one brings. Where the
+    two differ much, the evidence comes from rare draws in one density's tails, and a stream
+    of a few dozen steps mostly sees the median.
+
+    Returns
+    -------
+    dict
+        ``{"rational": {...}, "learned": {...}}``, each with ``mean``, ``median``, ``q10``, ``q90``
+        (nats) and ``p_own_wins`` (the share of draws whose own density is the higher).
+
+    Examples
+    --------
+    >>> from particlepred.smc.densities import LearnedDensity, NullDensity
+    >>> class Rat(NullDensity):  # a rational stand-in: a Gaussian 1 cm to the side
+    ...     def sample(self, n, rng):
+    ...         return super().sample(n, rng), None, 0.0
+    >>> rat = Rat(np.array([[0.01, 0.0]]), np.array([0.005]))
+    >>> lrn = LearnedDensity(np.zeros((1, 1, 2)), np.ones(1), 0.005)
+    >>> out = separation((rat, lrn), 4000, np.random.default_rng(0))
+    >>> round(out["rational"]["mean"], 1), round(out["learned"]["mean"], 1)  # KL = 0.01² / (2 · 0.005²)
+    (2.0, 2.0)
+    """
+    S = floor_m**2 * np.eye(2) + (0.0 if obs_cov is None else np.asarray(obs_cov, dtype=np.float64))
+    L = np.linalg.cholesky(S) if np.any(S) else np.zeros((2, 2))
+    rat, lrn = densities
+    out = {}
+    for own in ("rational", "learned"):
+        x = draws(densities, own, n, rng) + rng.standard_normal((n, 2)) @ L.T
+        lr, ll = rat.logpdf_xy(0, x, S), lrn.logpdf_xy(0, x, S)
+        r = lr - ll if own == "rational" else ll - lr
+        q10, med, q90 = np.quantile(r, [0.1, 0.5, 0.9])
+        out[own] = {"mean": float(r.mean()), "median": float(med), "q10": float(q10), "q90": float(q90),
+                    "p_own_wins": float(np.mean(r > 0))}
+    return out
 
 
 def _with_history(one, hist, dt=0.2):
@@ -44,9 +95,10 @@ def _with_history(one, hist, dt=0.2):
     return one
 
 
-def stream_pair(filt, scenes, windows, follows="recorded", switch_every=10, rng=None):
+def stream_pair(filt, scenes, windows, follows="recorded", switch_every=10, rng=None, after_step=None):
     """Step ``filt`` along ``windows`` of one pair; returns (StepResults, who generated each
-    step's observation (None for recorded ones))."""
+    step's observation (None for recorded ones)). ``after_step(filt, k)``, if given, is called
+    after step k, while ``filt`` still holds that step's prediction."""
     if follows not in FOLLOWS:
         raise ValueError(f"follows must be one of {FOLLOWS}, got {follows!r}")
     rng = np.random.default_rng(0) if rng is None else rng
@@ -64,6 +116,8 @@ def stream_pair(filt, scenes, windows, follows="recorded", switch_every=10, rng=
                 hist = one.arrays["pred_xy"][0, :H].copy()
         results.append(filt.step(one, 0, ego_plan=scenes.ego_xy[w, H : H + filt.predictor.n_future]))
         who.append(h)
+        if after_step is not None:
+            after_step(filt, k)
     return results, who
 
 
