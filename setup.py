@@ -4,11 +4,13 @@
 ``particlepred/planning/_kernels.py`` compiled by ``numba.pycc`` (see ``particlepred/_aot.py``),
 so that a fresh install's first prediction compiles nothing (about 5 s less cold start). The
 compilation runs in a child process; where it fails (no C compiler, an unusual platform) the
-install goes on without the module and prints why, and the kernels compile just in time on first
-use, as they did before. Everything else is declared in setup.cfg.
+install goes on without the module, says why (pip shows it with ``pip install -v``), and the
+kernels compile just in time on first use, as they did before. Everything else is declared in
+setup.cfg.
 """
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -55,6 +57,7 @@ class BuildKernels(build_ext):
         if ext.name != NAME:
             return super().build_extension(ext)
         target = Path(self.get_ext_fullpath(ext.name))
+        target.unlink(missing_ok=True)  # a failed rebuild must not leave (or package) an older module
         with tempfile.TemporaryDirectory() as tmp:
             try:
                 env = dict(os.environ, NUMBA_DISABLE_PERFORMANCE_WARNINGS="1", PYTHONWARNINGS="ignore")
@@ -62,8 +65,10 @@ class BuildKernels(build_ext):
                                      env=env, timeout=900)
                 built = sorted(Path(tmp).glob("_aot_kernels*"))
                 if run.returncode != 0 or not built:
-                    tail = (run.stderr or run.stdout).strip().splitlines()[-1:] or ["no output"]
-                    raise RuntimeError(f"exit status {run.returncode}: {tail[0]}")
+                    lines = (run.stderr or run.stdout).strip().splitlines()
+                    # the exception's own line, not what follows it (numba appends advice to some)
+                    errs = [ln for ln in lines if re.match(r"^[\w.]+(Error|Exception)\b", ln)]
+                    raise RuntimeError(f"exit status {run.returncode}: {(errs or lines or ['no output'])[-1]}")
                 target.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(built[0], target)
             except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
@@ -71,4 +76,5 @@ class BuildKernels(build_ext):
                       "they will compile just in time on first use", file=sys.stderr)
 
 
-setup(ext_modules=[Extension(NAME, sources=[])], cmdclass={"build_ext": BuildKernels})
+# optional: where the module could not be built, an editable install must not look for it to copy
+setup(ext_modules=[Extension(NAME, sources=[], optional=True)], cmdclass={"build_ext": BuildKernels})

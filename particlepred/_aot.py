@@ -5,19 +5,21 @@ are plain Python under numba's ``nopython`` rules, each with one explicit signat
 just in time they cost a fresh install about 5 s of its first step (numba compiles every kernel
 once per process until its cache is written), most of a cold start. ``pip install`` therefore
 also compiles them with ``numba.pycc`` into one extension module, ``particlepred._aot_kernels``
-(``setup.py``, which exports :data:`EXPORTS` and ``_source_digest``); where that module is importable and was built from the kernels' current source,
-the kernel modules use it, and neither numba nor LLVM is imported.
+(``setup.py``, which exports :data:`EXPORTS` and ``_source_digest``); where that module is
+importable, holds every export and was built from the current source (the kernel files and this
+one), the kernel modules use it, and neither numba nor LLVM is imported.
 
 Elsewhere, and always with ``PARTICLEPRED_AOT=0``, the kernels are ``numba.njit`` as before:
 a build without a C compiler, a kernel source edited after the install (the module records
-the SHA-256 of the two kernel files it was built from), a NumPy the module's ABI does not fit.
-The two paths run the same LLVM code, so their results are bit-identical
-(``tests/test_aot.py``).
+the SHA-256 of the files it was built from; ``pip install -e .`` again rebuilds it), a NumPy
+the module's ABI does not fit. The two paths compile the same LLVM IR, for a generic CPU of the
+architecture ahead of time and for this one just in time; without fast-math neither contracts
+or reorders floating-point operations, so their results are bit-identical (``tests/test_aot.py``).
 
 An ahead-of-time function checks nothing about its arguments (a float32 array where float64
 is declared reads garbage or crashes the interpreter), so each exported kernel is wrapped in a
 check of every argument against its signature that raises ``TypeError`` as numba's dispatcher
-would; it costs about a microsecond an argument.
+would; it costs about 7 µs a call of 8 arguments.
 
 Signatures are written as codes (``"R2"``: a C-contiguous read-only float64 2-D array; ``"W1"``:
 a writable one; ``"I1"``: read-only int64 1-D; ``"f8"``, ``"i8"``: scalars) so that this module
@@ -27,6 +29,7 @@ and the kernel modules import numba only when they compile.
 from __future__ import annotations
 
 import hashlib
+import numbers
 import operator
 import os
 from pathlib import Path
@@ -35,7 +38,8 @@ import numpy as np
 
 MODULE = "particlepred._aot_kernels"
 _HERE = Path(__file__).resolve().parent
-KERNEL_FILES = (_HERE / "geometry" / "_kernels.py", _HERE / "planning" / "_kernels.py")
+# the digest covers this file too: its export list and signature codes are part of the build
+KERNEL_FILES = (_HERE / "geometry" / "_kernels.py", _HERE / "planning" / "_kernels.py", Path(__file__).resolve())
 # the exported entry points (the kernels Python calls); the others are helpers they inline
 EXPORTS = {"particlepred.geometry._kernels": ("_frenet_into", "_cartesian_into", "_dtw_into"),
            "particlepred.planning._kernels": ("_derivs_into", "_values_into")}
@@ -70,6 +74,8 @@ def _load():
             return None  # built from other kernel source: the source wins
     except (AttributeError, OSError, TypeError, ValueError):
         return None
+    if not all(hasattr(mod, name) for names in EXPORTS.values() for name in names):
+        return None  # all or nothing: in use, the helpers stay plain Python that only compiled code calls
     return mod
 
 
@@ -92,9 +98,10 @@ def _array_check(code):
 
     def check(a, where):
         if not (isinstance(a, np.ndarray) and a.dtype == dtype and a.ndim == ndim and a.flags.c_contiguous
-                and (a.flags.writeable or not writable)):
+                and a.flags.aligned and (a.flags.writeable or not writable)):
             got = (f"{'read-only ' if isinstance(a, np.ndarray) and not a.flags.writeable else ''}"
-                   f"{a.dtype}[{a.ndim}-D, {'C' if a.flags.c_contiguous else 'strided'}]"
+                   f"{a.dtype}[{a.ndim}-D, {'C' if a.flags.c_contiguous else 'strided'}"
+                   f"{'' if a.flags.aligned else ', misaligned'}]"
                    if isinstance(a, np.ndarray) else type(a).__name__)
             raise TypeError(f"{where}: expected a C-contiguous {'writable ' if writable else ''}{dtype} array "
                             f"of {ndim} dimension(s), got {got}")
@@ -103,16 +110,19 @@ def _array_check(code):
 
 
 def _scalar_check(code):
-    conv = float if code == "f8" else operator.index
+    want = "a real number" if code == "f8" else "an integer"
 
     def check(a, where):
-        if isinstance(a, np.ndarray) and a.ndim:
-            raise TypeError(f"{where}: expected a scalar, got an array of shape {a.shape}")
+        if isinstance(a, np.ndarray):
+            raise TypeError(f"{where}: expected {want}, got an array of shape {a.shape}")
         try:
-            return conv(a)
-        except TypeError:
-            raise TypeError(f"{where}: expected {'a float' if code == 'f8' else 'an integer'}, "
-                            f"got {type(a).__name__}") from None
+            if code == "i8":
+                return operator.index(a)  # ints and numpy integers, not floats
+            if isinstance(a, (numbers.Real, np.bool_)):  # not str, Decimal or complex, as numba
+                return float(a)
+        except (TypeError, ValueError, OverflowError):
+            pass
+        raise TypeError(f"{where}: expected {want}, got {type(a).__name__}")
     return check
 
 

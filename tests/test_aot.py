@@ -116,13 +116,23 @@ def test_the_guard_refuses_what_compiled_code_cannot_read():
         "read-only output": (P, S, TH, lo, hi, xy, ro, d),
         "a list": (P.tolist(), S, TH, lo, hi, xy, s, d),
         "too few": (P, S, TH, lo, hi, xy, s),
+        "misaligned": (np.frombuffer(np.zeros(49, np.uint8).tobytes(), np.float64, 6, 1).reshape(3, 2), S, TH, lo, hi,
+                       xy, s, d),
     }
     for why, args in bad.items():
         with pytest.raises(TypeError, match="_frenet_into"):
             G._frenet_into(*args)
-    with pytest.raises(TypeError, match="argument 9: expected a scalar"):
-        K._values_into(np.zeros((1, 5)), np.zeros((1, 5)), S, P, TH, np.zeros(3), np.zeros((5, 3, 2)), 2.0, 1.0,
-                       np.zeros(2), np.zeros((1, 5)), np.zeros((1, 5)), np.zeros(1))  # an array as the cutoff
+    # the shapes the kernel indexes (out (N, 2), scratch (F, 2) and (F,)): neither path checks
+    # bounds, and a short scratch array is written past its end
+    P = np.column_stack([S, np.zeros(3)])
+    args = [np.zeros((1, 5)), np.zeros((1, 5)), S, P, TH, np.zeros(3), np.zeros((5, 3, 2)), 2.0, 1.0, -1.0,
+            np.zeros((1, 2)), np.zeros((5, 2)), np.zeros(5)]
+    K._values_into(*args)
+    for cutoff in (np.zeros(2), np.array(1.0), "2.0", 1 + 2j, None):  # argument 9, a float
+        with pytest.raises(TypeError, match="_values_into argument 9: expected a real number"):
+            K._values_into(*args[:9], cutoff, *args[10:])
+    K._values_into(*args[:9], np.float32(-1.0), *args[10:])  # numpy reals and ints are floats, as in numba
+    K._values_into(*args[:9], -1, *args[10:])
 
 
 def test_just_in_time_where_switched_off_or_built_from_other_source(monkeypatch):
@@ -135,7 +145,16 @@ def test_just_in_time_where_switched_off_or_built_from_other_source(monkeypatch)
     assert (_aot._load() is not None) == BUILT
 
 
+def test_a_module_without_every_kernel_is_not_used(monkeypatch):
+    _need_built()
+    extra = dict(_aot.EXPORTS)
+    extra["particlepred.planning._kernels"] = extra["particlepred.planning._kernels"] + ("_segment",)
+    monkeypatch.setattr(_aot, "EXPORTS", extra)  # a kernel exported since the module was built
+    assert _aot._load() is None
+
+
 def test_the_digest_follows_the_kernel_source(tmp_path, monkeypatch):
+    assert Path(_aot.__file__).resolve() in _aot.KERNEL_FILES  # its export list and codes are the build's too
     files = [tmp_path / "a.py", tmp_path / "b.py"]
     for f in files:
         f.write_text("x = 1\n")
