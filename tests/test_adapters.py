@@ -100,6 +100,23 @@ def test_the_stream_window_carries_the_reported_position_std():
     assert abs(float(w.arrays["ego_pos_std"][0]) - 0.1) < 1e-12 and float(w.arrays["pred_pos_std"][0]) == 0.0
 
 
+def test_the_stream_window_turns_a_heading_that_points_backwards():
+    """A tracker whose heading for one vehicle is off by pi (as vehicle_tracks_032's track 83 is
+    recorded): the window's heading is turned to the direction of travel, the other's kept."""
+    from particlepred.adapters import Observation
+    from particlepred.smc.stream import ObservationBuffer
+
+    buf = ObservationBuffer()
+    for k in range(6):
+        buf.add(Observation(t=0.2 * k, track_id=1, x=-2.0 * k, y=0.0, vx=-10.0, vy=0.0, heading=0.05,
+                            length=4.5, width=1.8))  # driving west, heading reported east
+        buf.add(Observation(t=0.2 * k, track_id=2, x=2.0 * k, y=5.0, vx=10.0, vy=0.0, heading=0.05,
+                            length=4.5, width=1.8))
+    w = buf.window(1, 2).arrays
+    np.testing.assert_allclose(np.cos(w["ego_psi"][0]), -np.cos(0.05), atol=1e-12)
+    np.testing.assert_allclose(w["pred_psi"][0], 0.05, atol=1e-12)
+
+
 def test_the_buffer_forgets_tracks_it_no_longer_sees():
     """New surrounding ids all the time: the buffer holds only the recently seen ones."""
     from particlepred.adapters import Observation

@@ -94,6 +94,38 @@ def test_heading_switches_at_threshold():
 # ---------------------------------------------------------------- bad files
 
 
+def test_a_yaw_that_points_backwards_is_turned_and_reported(tmp_path):
+    """A track whose psi_rad is 180° from its velocity in most moving rows has every row's yaw
+    turned by pi (vehicle_tracks_032's track 83, below); one backwards row among moving rows, or a
+    vehicle too slow to tell, is left as recorded."""
+    lines = [HEADER]
+    lines += [row(1, f, x=-0.5 * f, vx=-5.0, vy=0.1, psi=0.0) for f in range(1, 5)]  # moving west, yaw east
+    lines += [row(1, 5, x=-2.5, vx=0.0, vy=0.0, psi=0.2)]  # at rest: turned with its track
+    lines += [row(2, f, y=0.4 * f, vx=0.0, vy=4.0, psi=np.pi / 2 if f != 2 else -np.pi / 2) for f in range(1, 5)]
+    lines += [row(3, f, vx=0.5, vy=0.0, psi=np.pi) for f in range(1, 4)]  # 0.5 m/s: psi decides
+    with pytest.warns(UserWarning, match=r"track\(s\) 1 \(4 of 4 moving rows\): their yaw was turned"):
+        rec = read_tracks(write(tmp_path, lines))
+    assert rec.turned_yaw == (1,)
+    np.testing.assert_allclose(np.cos(rec.tracks[1].psi), [-1, -1, -1, -1, -np.cos(0.2)], atol=1e-12)
+    np.testing.assert_allclose(np.sin(rec.tracks[1].psi)[-1], -np.sin(0.2), atol=1e-12)
+    assert (np.abs(rec.tracks[1].psi) <= np.pi).all()
+    np.testing.assert_array_equal(rec.tracks[2].psi, [np.pi / 2, -np.pi / 2, np.pi / 2, np.pi / 2])
+    np.testing.assert_array_equal(rec.tracks[3].psi, np.pi)
+    assert rec.resample(2).turned_yaw == (1,)
+
+
+def test_the_one_backwards_yaw_of_the_ft_recordings():
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "interaction", "recorded_trackfiles",
+                        SCENARIO, "vehicle_tracks_032.csv")
+    if not os.path.exists(path):
+        pytest.skip("the full INTERACTION recordings (../shared) are not here")
+    with pytest.warns(UserWarning, match="track\\(s\\) 83 \\(144 of 144 moving rows\\)"):
+        rec = read_tracks(path)
+    tr = rec.tracks[83]
+    moving = tr.speed >= 1.0
+    assert rec.turned_yaw == (83,) and (np.cos(tr.psi - np.arctan2(tr.vxy[:, 1], tr.vxy[:, 0]))[moving] > 0.9).all()
+
+
 def test_missing_file(tmp_path):
     raises(tmp_path / "nope.csv", "not found")
 

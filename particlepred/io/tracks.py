@@ -3,11 +3,19 @@
 A track file is a CSV with one row per (track, frame) at 10 Hz. :func:`read_tracks` returns
 data obeying what downstream code relies on (frames strictly increasing without gaps, finite
 values, positive footprint) or raises a one-line ``DataError`` naming file, line or track.
+
+A recorded yaw that points backwards is turned round (:func:`oriented_yaw`): in FT's 36
+recordings one track (vehicle_tracks_032, track 83) has ``psi_rad`` 180° from its velocity in all
+of its 144 moving rows. Every local frame built on it is mirrored, which put the CVAE's inputs
+five standard deviations out and its 1 s prediction 1.1–1.3 m off where the KF prior, which
+reads positions only, was within 0.25 m (the six test windows above the tail threshold at 1 s).
+Such a track is reported in :attr:`Recording.turned_yaw` and warned about once.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -20,6 +28,37 @@ __all__ = ["Track", "Recording", "read_tracks"]
 RAW_DT = 0.1
 #: Below this speed [m/s] the measured velocity direction is noise, so the heading is psi.
 HEADING_MIN_SPEED = 0.2
+#: From this speed [m/s] the velocity's direction decides which way a recorded yaw points.
+YAW_CHECK_MIN_SPEED = 1.0
+
+
+def oriented_yaw(psi, vxy, min_speed=YAW_CHECK_MIN_SPEED):
+    """``psi`` turned by π where it points backwards: where more than half of the rows moving at
+    ``min_speed`` or faster have a yaw more than 90° from their velocity's direction, every row's
+    yaw is turned (a vehicle on a roundabout does not reverse at 1 m/s; a yaw estimate can be
+    off by π for a whole track).
+
+    Returns
+    -------
+    (psi, n_against, n_moving) : the yaw (the same array where nothing is turned), the rows that
+        point against their velocity, the moving rows.
+
+    Examples
+    --------
+    >>> v = np.array([[-5.0, 0.0], [-5.0, 0.1], [0.0, 0.0]])
+    >>> psi, against, moving = oriented_yaw(np.zeros(3), v)
+    >>> np.round(np.abs(psi), 3).tolist(), against, moving  # ±π, the same direction
+    ([3.142, 3.142, 3.142], 2, 2)
+    >>> oriented_yaw(np.full(3, np.pi), v)[1:]
+    (0, 2)
+    """
+    psi, vxy = np.asarray(psi, dtype=np.float64), np.asarray(vxy, dtype=np.float64)
+    moving = np.hypot(vxy[..., 0], vxy[..., 1]) >= min_speed
+    against = moving & (np.cos(psi - np.arctan2(vxy[..., 1], vxy[..., 0])) < 0)
+    n_against, n_moving = int(against.sum()), int(moving.sum())
+    if 2 * n_against > n_moving:
+        psi = np.mod(psi + 2 * np.pi, 2 * np.pi) - np.pi  # psi + π, in [−π, π)
+    return psi, n_against, n_moving
 
 _NUMERIC = ("track_id", "frame_id", "timestamp_ms", "x", "y", "vx", "vy",
             "psi_rad", "length", "width")
@@ -79,6 +118,8 @@ class Recording:
     path: str
     dt: float
     tracks: dict[int, Track] = field(default_factory=dict)
+    #: ids of the tracks whose recorded yaw pointed backwards and was turned (:func:`oriented_yaw`)
+    turned_yaw: tuple = ()
 
     def resample(self, step: int = 2) -> Recording:
         """Keep the rows with ``frame_id % step == 0``.
@@ -101,7 +142,7 @@ class Recording:
             keep = tr.frame % step == 0
             if keep.any():
                 tracks[tid] = tr._take(keep)
-        return Recording(self.name, self.path, self.dt * step, tracks)
+        return Recording(self.name, self.path, self.dt * step, tracks, self.turned_yaw)
 
     def frame_range(self) -> tuple[int, int]:
         """First and last frame id over all tracks (inclusive)."""
@@ -276,7 +317,7 @@ def read_tracks(path: str | os.PathLike) -> Recording:
     frame = data["frame_id"].astype(np.int64)
     order = _check_order(path, tid, frame, data["timestamp_ms"])
     starts = np.flatnonzero(np.r_[True, tid[order][1:] != tid[order][:-1]])
-    tracks = {}
+    tracks, turned = {}, []
     for rows in np.split(order, starts[1:]):
         track_id = int(tid[rows[0]])
         kinds = set(agent[rows])
@@ -284,6 +325,9 @@ def read_tracks(path: str | os.PathLike) -> Recording:
             _fail(path, f"track {track_id}", f"agent_type changes within the track "
                                              f"({', '.join(sorted(kinds))})")
         col = {c: data[c][rows] for c in ("x", "y", "vx", "vy")}
+        psi, against, moving = oriented_yaw(data["psi_rad"][rows], np.column_stack((col["vx"], col["vy"])))
+        if 2 * against > moving:
+            turned.append((track_id, against, moving))
         tracks[track_id] = Track(
             track_id=track_id,
             agent_type=str(agent[rows[0]]),
@@ -291,9 +335,13 @@ def read_tracks(path: str | os.PathLike) -> Recording:
             t=_readonly(data["timestamp_ms"][rows] / 1000.0),
             xy=_readonly(np.column_stack((col["x"], col["y"]))),
             vxy=_readonly(np.column_stack((col["vx"], col["vy"]))),
-            psi=_readonly(data["psi_rad"][rows]),
+            psi=_readonly(np.ascontiguousarray(psi, dtype=np.float64)),
             length=float(np.median(data["length"][rows])),
             width=float(np.median(data["width"][rows])),
         )
     name = os.path.splitext(os.path.basename(path))[0]
-    return Recording(name=name, path=path, dt=RAW_DT, tracks=tracks)
+    if turned:
+        warnings.warn(f"{path}: psi_rad points against the velocity for track(s) "
+                      + ", ".join(f"{t} ({a} of {m} moving rows)" for t, a, m in turned)
+                      + ": their yaw was turned by pi", stacklevel=2)
+    return Recording(name=name, path=path, dt=RAW_DT, tracks=tracks, turned_yaw=tuple(t for t, _, _ in turned))

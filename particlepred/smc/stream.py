@@ -8,7 +8,9 @@ surrounding vehicles' histories, sizes, and the reported position std. A grid po
 observations that bracket it at most :data:`MAX_GAP_S` apart, or, just beyond the first or the
 last observation (within :data:`TIME_TOL_S`), one that carries it there by its own velocity; a
 longer gap therefore restarts the history until it again covers 1 s. Positions and velocities
-are interpolated linearly, headings along the shorter arc.
+are interpolated linearly, headings along the shorter arc; a track whose reported heading points
+against its velocity for most of its buffered moving observations has it turned round first
+(:func:`~particlepred.io.tracks.oriented_yaw`, as for a recorded track).
 
 It never raises on an odd observation: :meth:`ObservationBuffer.add` returns the problem (NaN, a
 size <= 0, time not after the track's last) and drops that observation, so the stream carries on.
@@ -20,6 +22,7 @@ from collections import deque
 
 import numpy as np
 
+from particlepred.io.tracks import oriented_yaw
 from particlepred.limits import MAX_SPEED_MPS
 
 DT = 0.2
@@ -108,7 +111,10 @@ class ObservationBuffer:
             return None
         ts = np.fromiter((o.t for o in obs), np.float64, len(obs))
         vals = np.array([(o.x, o.y, o.vx, o.vy) for o in obs])
-        psi = np.fromiter((o.heading for o in obs), np.float64, len(obs))
+        # a heading that points backwards for most of the buffered moving observations is turned
+        # round, as read_tracks does for a recorded track (a yaw estimate off by pi mirrors every
+        # local frame built on it)
+        psi = oriented_yaw(np.fromiter((o.heading for o in obs), np.float64, len(obs)), vals[:, 2:])[0]
         out, out_psi, used = np.full((len(times), 4), np.nan), np.full(len(times), np.nan), set()
         for k, tau in enumerate(times):
             j = int(np.argmin(np.abs(ts - tau)))
