@@ -102,19 +102,32 @@ def test_the_stream_window_carries_the_reported_position_std():
 
 def test_the_stream_window_turns_a_heading_that_points_backwards():
     """A tracker whose heading for one vehicle is off by pi (as vehicle_tracks_032's track 83 is
-    recorded): the window's heading is turned to the direction of travel, the other's kept."""
+    recorded): once 5 of its observations moving at >= 1 m/s point backwards, its windows'
+    heading is turned to the direction of travel, and stays turned while it waits; a vehicle
+    that reverses for a moment, or one seen moving too few times, keeps its reported heading."""
     from particlepred.adapters import Observation
     from particlepred.smc.stream import ObservationBuffer
 
+    def ob(t, tid, x, y, vx, heading):
+        return Observation(t=t, track_id=tid, x=x, y=y, vx=vx, vy=0.0, heading=heading, length=4.5, width=1.8)
+
     buf = ObservationBuffer()
     for k in range(6):
-        buf.add(Observation(t=0.2 * k, track_id=1, x=-2.0 * k, y=0.0, vx=-10.0, vy=0.0, heading=0.05,
-                            length=4.5, width=1.8))  # driving west, heading reported east
-        buf.add(Observation(t=0.2 * k, track_id=2, x=2.0 * k, y=5.0, vx=10.0, vy=0.0, heading=0.05,
-                            length=4.5, width=1.8))
+        buf.add(ob(0.2 * k, 1, -2.0 * k, 0.0, -10.0, 0.05))  # driving west, heading reported east
+        buf.add(ob(0.2 * k, 2, 2.0 * k, 5.0, 10.0 if k != 3 else -2.0, 0.05))  # one reversing moment
     w = buf.window(1, 2).arrays
     np.testing.assert_allclose(np.cos(w["ego_psi"][0]), -np.cos(0.05), atol=1e-12)
     np.testing.assert_allclose(w["pred_psi"][0], 0.05, atol=1e-12)
+    for k in range(6, 12):  # vehicle 1 waits: nothing moving to decide by, the decision stands
+        buf.add(ob(0.2 * k, 1, -10.0, 0.0, 0.0, 0.05))
+        buf.add(ob(0.2 * k, 2, 2.0 * k, 5.0, 10.0, 0.05))
+    np.testing.assert_allclose(np.cos(buf.window(1, 2).arrays["ego_psi"][0]), -np.cos(0.05), atol=1e-12)
+    few = ObservationBuffer()
+    for k in range(6):  # moving backwards only in its first 4 observations: too few to decide
+        few.add(ob(0.2 * k, 1, -0.5 * k, 0.0, -10.0 if k < 4 else 0.0, 0.05))
+        few.add(ob(0.2 * k, 2, 2.0 * k, 5.0, 10.0, 0.05))
+    np.testing.assert_allclose(few.window(1, 2).arrays["ego_psi"][0], 0.05, atol=1e-12)
+    assert buf.yaw_turned(1) and not buf.yaw_turned(2) and not few.yaw_turned(1)
 
 
 def test_the_buffer_forgets_tracks_it_no_longer_sees():

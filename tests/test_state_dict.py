@@ -85,6 +85,21 @@ def test_a_restored_stream_continues_bit_identically(stream, via):
     assert np.array_equal(f.ratio.p, g.ratio.p)
 
 
+def test_the_buffers_heading_counts_round_trip(stream):
+    """The per-track counts behind a turned heading survive a state dict (they outlive the 1.6 s
+    of observations the buffer keeps), and a state saved without them loads with none."""
+    f = PredictionFilter.from_pretrained(n_particles=50, seed=0).track(EGO, PRED)
+    for _, z in stream[:14]:
+        f.update(z)
+    sd = f.state_dict()
+    assert f.buffer.yaw_counts and len(json.loads(sd["buffer.yaw_ids"])) == len(f.buffer.yaw_counts)
+    g = PredictionFilter.from_pretrained(n_particles=50, seed=1).load_state_dict(_as_npz(sd))
+    assert g.buffer.yaw_counts == f.buffer.yaw_counts
+    old = {k: v for k, v in sd.items() if not k.startswith("buffer.yaw")}
+    h = PredictionFilter.from_pretrained(n_particles=50, seed=1).load_state_dict(old)
+    assert h.buffer.yaw_counts == {}
+
+
 def test_a_state_before_any_step_and_without_a_pair_round_trips():
     f = PredictionFilter.from_pretrained(n_particles=50, seed=2)
     g = PredictionFilter.from_pretrained(n_particles=50, seed=3).load_state_dict(_as_npz(f.state_dict()))
@@ -101,6 +116,8 @@ def test_a_state_before_any_step_and_without_a_pair_round_trips():
     (lambda sd: sd.update(torch_rng=np.zeros(3, np.uint8)), "'torch_rng' is not a torch generator state"),
     (lambda sd: sd.update(format="something else"), "format"),
     (lambda sd: sd.update({"ratio.config": json.dumps({"r": 1.0})}), "settings"),
+    (lambda sd: sd.update({"buffer.yaw_counts": np.array([[1, 2]] * len(json.loads(sd["buffer.yaw_ids"])))}),
+     "backwards <= moving"),
 ])
 def test_a_bad_state_raises_one_line_and_changes_nothing(stream, break_it, match):
     f = PredictionFilter.from_pretrained(n_particles=50, seed=0).track(EGO, PRED)

@@ -145,7 +145,7 @@ def build_parser():
                    help="closed loop: draw the pred's next observed position from this hypothesis")
     p.add_argument("--switch-every", type=_int_at_least(1), default=10,
                    help="with --pred-follows switch: steps per hypothesis, starting rational")
-    p.add_argument("--separation", type=_int_at_least(0, 100000), default=0,
+    p.add_argument("--separation", type=_int_at_least(0, 10000), default=0,
                    help="also report, per step, the log-likelihood ratio of N draws from each hypothesis "
                         "(its median and mean: how well the observation can tell them apart); 0: off")
     p.set_defaults(func=cmd_stream)
@@ -222,6 +222,7 @@ def main(argv=None):
     shown = warnings.formatwarning
     # a warning (a modified artifact loaded as asked) is one line, like an error
     warnings.formatwarning = lambda message, *a, **k: f"particlepred {args.command}: warning: {message}\n"
+    warnings.simplefilter("once", UserWarning)  # a recording read twice (scenes, then scoring) warns once
     try:
         with handling(f"particlepred {args.command}: interrupted"):  # a real Ctrl-C: one line, exit 130
             check_outputs(args)  # before any work: a bad output path is refused in a moment

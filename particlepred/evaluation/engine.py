@@ -159,6 +159,12 @@ def _init_worker(threads, warm=None):
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
         except (OSError, AttributeError):  # another libc: the pool's own shutdown still ends them
             pass
+    import warnings
+
+    # a data warning (a recorded yaw turned round) as one line, once per message, as the CLI
+    # prints its own: a worker reads its recordings again and would repeat it in Python's format
+    warnings.formatwarning = lambda message, *a, **k: f"particlepred: warning: {message}\n"
+    warnings.simplefilter("once", UserWarning)
     _prepare(threads)
     if warm is not None:
         try:

@@ -22,7 +22,9 @@ modality) and MR, the share of cases where no modality's final position is withi
 threshold of 1 m and a longitudinal one of 1 m (v < 1.4 m/s) to 2 m (v ≥ 11 m/s), linear in
 between, both in the ground truth's final heading frame (:func:`miss`). The challenge's text says
 the "ego agent"'s speed; here heading and speed are the *target's* recorded ``psi_rad`` and
-hypot(vx, vy) at its final frame. The challenge's cases come from dataset v1.2's own split, so
+hypot(vx, vy) at its final frame (``psi_rad`` as :func:`~particlepred.io.read_tracks` returns it: a
+yaw that points backwards is turned by π, which leaves the miss box, symmetric in both axes,
+the same). The challenge's cases come from dataset v1.2's own split, so
 these numbers are comparable in kind, not in value.
 """
 

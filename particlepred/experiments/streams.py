@@ -46,10 +46,12 @@ def separation(densities, n, rng, obs_cov=None, floor_m=0.0):
     For ``n`` draws of the next observed position from each hypothesis (:func:`draws`, plus
     observation noise of covariance floor² I + ``obs_cov``), the log-likelihood ratio
     log p_own − log p_other, each density scored as the filter scores an observation. Its mean
-    is a Monte Carlo estimate of the Kullback–Leibler divergence, the evidence an observation
-    from that hypothesis brings on average; its median is what a typical one brings. Where the
-    two differ much, the evidence comes from rare draws in one density's tails, and a stream
-    of a few dozen steps mostly sees the median.
+    is the evidence an observation drawn as the closed loop draws it brings on average (the
+    Kullback–Leibler divergence where the sampler is the density scored; the rational sampler
+    applies the bounds, which its density does not, so the mean can even be negative); its
+    median is what a typical one brings. Where the two differ much, the evidence comes from rare
+    draws in one density's tails. The closed loop (:func:`stream_pair`) draws without the
+    observation noise; at the 1 mm floor the difference is nil.
 
     Returns
     -------

@@ -306,7 +306,9 @@ def _buffer_state(buf):
             "buffer.obs": np.array([[float(getattr(o, f)) for f in _OBS_FIELDS] for o in obs],
                                    dtype=np.float64).reshape(-1, len(_OBS_FIELDS)),
             "buffer.cov": cov, "buffer.has_cov": has, "buffer.latest": float(buf.latest),
-            "buffer.jump": _nan_if_none(buf._jump)}
+            "buffer.jump": _nan_if_none(buf._jump),
+            "buffer.yaw_ids": json.dumps([_id_json(i) for i in buf.yaw_counts]),
+            "buffer.yaw_counts": np.array(list(buf.yaw_counts.values()), dtype=np.int64).reshape(-1, 2)}
 
 
 def _read_buffer(rd):
@@ -342,6 +344,14 @@ def _read_buffer(rd):
     buf.latest = rd.number("buffer.latest")
     jump = rd.number("buffer.jump")
     buf._jump = None if math.isnan(jump) else jump
+    if "buffer.yaw_ids" in rd.sd:  # absent in a state saved before headings were checked
+        yaw_ids = rd.json("buffer.yaw_ids")
+        if not isinstance(yaw_ids, list) or not all(isinstance(i, (int, str)) and not isinstance(i, bool) for i in yaw_ids):
+            raise DataError("state_dict: 'buffer.yaw_ids' must be a list of int or str track ids")
+        yc = rd.array("buffer.yaw_counts", np.int64, (len(yaw_ids), 2))
+        if (yc < 0).any() or (yc[:, 1] > yc[:, 0]).any():
+            raise DataError("state_dict: 'buffer.yaw_counts' must be 0 <= backwards <= moving per track")
+        buf.yaw_counts = {tid: [int(a), int(b)] for tid, (a, b) in zip(yaw_ids, yc)}
     return buf
 
 

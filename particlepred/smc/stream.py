@@ -9,8 +9,9 @@ observations that bracket it at most :data:`MAX_GAP_S` apart, or, just beyond th
 last observation (within :data:`TIME_TOL_S`), one that carries it there by its own velocity; a
 longer gap therefore restarts the history until it again covers 1 s. Positions and velocities
 are interpolated linearly, headings along the shorter arc; a track whose reported heading points
-against its velocity for most of its buffered moving observations has it turned round first
-(:func:`~particlepred.io.tracks.oriented_yaw`, as for a recorded track).
+against its velocity in most of its observations moving at >= 1 m/s so far has it turned round
+(:meth:`ObservationBuffer.yaw_turned`, the rule :func:`~particlepred.io.tracks.oriented_yaw`
+applies to a recorded track).
 
 It never raises on an odd observation: :meth:`ObservationBuffer.add` returns the problem (NaN, a
 size <= 0, time not after the track's last) and drops that observation, so the stream carries on.
@@ -18,11 +19,12 @@ size <= 0, time not after the track's last) and drops that observation, so the s
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
 
-from particlepred.io.tracks import oriented_yaw
+from particlepred.io.tracks import YAW_CHECK_MIN_SPEED
 from particlepred.limits import MAX_SPEED_MPS
 
 DT = 0.2
@@ -32,6 +34,7 @@ TIME_TOL_S = 0.02  # s: an observation this close to a grid time stands for it (
 KEEP_S = 1.6  # s of raw observations kept per track: the 1 s grid plus room for a gap at its start
 JUMP_SLACK_M = 3.0  # m: a tracker's own position error on top of the largest plausible motion
 JUMP_S = 30.0  # s: an observation this far ahead of the newest is dropped unless a second one confirms it
+YAW_MIN_MOVING = 5  # moving observations a track needs before its heading may be turned round (noisy first velocities)
 
 
 class ObservationBuffer:
@@ -60,6 +63,8 @@ class ObservationBuffer:
         self.tracks = {}
         self.latest = -np.inf  # the newest observation time seen
         self._jump = None  # a far-ahead time seen once, waiting for a second observation to confirm it
+        # per track: [observations moving at >= 1 m/s, those whose heading points against the velocity]
+        self.yaw_counts = {}
         self.meta = {"scenario": scenario, "files": ["stream"], "routes": list(routes),
                      "criteria": {"n_hist": n_hist, "n_future": 0, "dt": self.dt}}
 
@@ -81,6 +86,7 @@ class ObservationBuffer:
             stale = [tid for tid, buf in self.tracks.items() if buf and buf[-1].t < self.latest - self.forget_s]
             for tid in stale:
                 del self.tracks[tid]
+                self.yaw_counts.pop(tid, None)
         if problem is None:
             buf = self.tracks.setdefault(track_key(ob.track_id), deque())
             jump = np.hypot(ob.x - buf[-1].x, ob.y - buf[-1].y) if buf else 0.0
@@ -92,7 +98,19 @@ class ObservationBuffer:
                 buf.append(ob)
                 while buf and buf[0].t < ob.t - self.keep_s:
                     buf.popleft()
+                if math.hypot(ob.vx, ob.vy) >= YAW_CHECK_MIN_SPEED:  # counted over the track's life, not the buffer's
+                    n = self.yaw_counts.setdefault(track_key(ob.track_id), [0, 0])
+                    n[0] += 1
+                    n[1] += math.cos(ob.heading - math.atan2(ob.vy, ob.vx)) < 0
         return None if problem is None else f"track {ob.track_id} at t={ob.t}: {problem}"
+
+    def yaw_turned(self, track_id):
+        """Whether the track's heading is turned round in its windows: of its observations so far
+        moving at >= 1 m/s (at least :data:`YAW_MIN_MOVING`), more than half point more than 90°
+        from their velocity. One decision per track, as :func:`~particlepred.io.tracks.oriented_yaw`
+        makes for a recorded track: a vehicle that waits or briefly reverses keeps it."""
+        n = self.yaw_counts.get(track_key(track_id))
+        return bool(n is not None and n[0] >= YAW_MIN_MOVING and 2 * n[1] > n[0])
 
     def grid(self, t):
         """The history's grid times ending at ``t`` (n_hist,), oldest first."""
@@ -111,10 +129,9 @@ class ObservationBuffer:
             return None
         ts = np.fromiter((o.t for o in obs), np.float64, len(obs))
         vals = np.array([(o.x, o.y, o.vx, o.vy) for o in obs])
-        # a heading that points backwards for most of the buffered moving observations is turned
-        # round, as read_tracks does for a recorded track (a yaw estimate off by pi mirrors every
-        # local frame built on it)
-        psi = oriented_yaw(np.fromiter((o.heading for o in obs), np.float64, len(obs)), vals[:, 2:])[0]
+        psi = np.fromiter((o.heading for o in obs), np.float64, len(obs))
+        if self.yaw_turned(track_id):  # its heading points backwards (see add): turned round
+            psi = np.mod(psi + 2 * np.pi, 2 * np.pi) - np.pi
         out, out_psi, used = np.full((len(times), 4), np.nan), np.full(len(times), np.nan), set()
         for k, tau in enumerate(times):
             j = int(np.argmin(np.abs(ts - tau)))
