@@ -78,6 +78,27 @@ def test_faults_give_their_reasons_and_typed_flags(clean):
     assert r is not None and any(fl.reason is R.PLAN_REPLACED for fl in f.status.flags)
 
 
+def test_a_heading_that_points_backwards_is_flagged_once_and_turned(clean):
+    """The ego's tracker reports its heading off by pi (as vehicle_tracks_032's track 83 is
+    recorded): flagged once, naming the track, to a single filter and to a multi-pair filter's
+    pair; the stream's numbers are those of the true headings."""
+    from particlepred.smc.multipair import MultiPairFilter
+
+    turned = [[dataclasses.replace(o, heading=o.heading + np.pi) if o.track_id == EGO else o for o in z]
+              for _, z in clean[:30]]
+    f = PredictionFilter.from_pretrained(n_particles=50, seed=0).track(EGO, PRED)
+    g = PredictionFilter.from_pretrained(n_particles=50, seed=0).track(EGO, PRED)
+    m = MultiPairFilter.from_pretrained(n_particles=50, seed=0).track([(EGO, PRED)])
+    for (_, z), zt in zip(clean[:30], turned):
+        a, b = f.update(z), g.update(zt)
+        m.update(zt)
+        assert (a is None) == (b is None) and (a is None or np.array_equal(a.pred_xy, b.pred_xy))
+    for flags in (g.flags, m.flags, m.filters[(EGO, PRED)].flags):
+        yaw = [fl for fl in flags if fl.reason is R.YAW_TURNED]
+        assert len(yaw) == 1 and yaw[0].track_id == EGO and "turned round" in yaw[0], list(flags)
+    assert not any(fl.reason is R.YAW_TURNED for fl in f.flags)
+
+
 def test_a_vehicle_never_seen_is_not_ready_and_track_resets_the_status(clean):
     f = PredictionFilter.from_pretrained(n_particles=50, seed=0).track(EGO, "nobody")
     assert f.status is None

@@ -413,6 +413,8 @@ class PredictionFilter:
             if problem is not None:
                 self._flag(problem, UpdateReason.OBSERVATION_REJECTED, getattr(ob, "t", float("nan")),
                            getattr(ob, "track_id", None))
+            for tid, t, message in self.buffer.take_turned():
+                self._flag(message, UpdateReason.YAW_TURNED, t, tid)
 
     def _advance(self, ego_plan):
         """The model steps the buffer now owes the pair (a generator: see :meth:`_drive`)."""

@@ -307,18 +307,18 @@ class MultiPairFilter:
         try:
             for ob in [z] if hasattr(z, "track_id") else list(z):
                 problem = self.buffer.add(ob)
-                if problem is None:
-                    continue
-                tid = getattr(ob, "track_id", None)
-                fl = Flag(problem, UpdateReason.OBSERVATION_REJECTED, getattr(ob, "t", float("nan")), tid)
-                self.flags.append(fl)
-                try:
-                    mine = by_track.get(track_key(tid), [])
-                except TypeError:  # an unhashable id names no pair
-                    mine = []
-                for f in mine:
-                    f.flags.append(fl)
-                    f._raised.append(fl)
+                raised = [] if problem is None else [Flag(problem, UpdateReason.OBSERVATION_REJECTED,
+                                                          getattr(ob, "t", float("nan")), getattr(ob, "track_id", None))]
+                raised += [Flag(msg, UpdateReason.YAW_TURNED, t, tid) for tid, t, msg in self.buffer.take_turned()]
+                for fl in raised:
+                    self.flags.append(fl)
+                    try:
+                        mine = by_track.get(track_key(fl.track_id), [])
+                    except TypeError:  # an unhashable id names no pair
+                        mine = []
+                    for f in mine:
+                        f.flags.append(fl)
+                        f._raised.append(fl)
             results = self._run({key: f._advance(plans.get(key)) for key, f in filters.items()})
         finally:
             for f in filters.values():

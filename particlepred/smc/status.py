@@ -39,6 +39,7 @@ class UpdateReason(enum.Enum):
     OBSERVATION_REJECTED = "observation rejected"  # a flag: an observation dropped (NaN, time backwards, a jump)
     COVARIANCE_IGNORED = "covariance ignored"  # a flag: the pred's covariance was unusable at a step
     PLAN_REPLACED = "plan replaced"  # a flag: a non-finite ego plan, the ego's marginal stood in
+    YAW_TURNED = "yaw turned"  # a flag: a track's heading pointed against its velocity and is turned round
 
 
 #: The reasons with which a model step ran (``UpdateStatus.result`` is then set).

@@ -65,6 +65,7 @@ class ObservationBuffer:
         self._jump = None  # a far-ahead time seen once, waiting for a second observation to confirm it
         # per track: [observations moving at >= 1 m/s, those whose heading points against the velocity]
         self.yaw_counts = {}
+        self.newly_turned = []  # (track id, t, backwards, moving) of tracks turned since take_turned()
         self.meta = {"scenario": scenario, "files": ["stream"], "routes": list(routes),
                      "criteria": {"n_hist": n_hist, "n_future": 0, "dt": self.dt}}
 
@@ -99,9 +100,12 @@ class ObservationBuffer:
                 while buf and buf[0].t < ob.t - self.keep_s:
                     buf.popleft()
                 if math.hypot(ob.vx, ob.vy) >= YAW_CHECK_MIN_SPEED:  # counted over the track's life, not the buffer's
+                    before = self.yaw_turned(ob.track_id)
                     n = self.yaw_counts.setdefault(track_key(ob.track_id), [0, 0])
                     n[0] += 1
                     n[1] += math.cos(ob.heading - math.atan2(ob.vy, ob.vx)) < 0
+                    if not before and self.yaw_turned(ob.track_id):
+                        self.newly_turned.append((ob.track_id, ob.t, n[1], n[0]))
         return None if problem is None else f"track {ob.track_id} at t={ob.t}: {problem}"
 
     def yaw_turned(self, track_id):
@@ -111,6 +115,14 @@ class ObservationBuffer:
         makes for a recorded track: a vehicle that waits or briefly reverses keeps it."""
         n = self.yaw_counts.get(track_key(track_id))
         return bool(n is not None and n[0] >= YAW_MIN_MOVING and 2 * n[1] > n[0])
+
+    def take_turned(self):
+        """The flags' messages, (track id, t, message), of the tracks whose heading was turned
+        round since the last call (each track once, when its observations first decide it)."""
+        out = [(tid, t, f"track {tid} at t={t}: its heading points against its velocity in {b} of its {m} "
+                        "moving observations; turned round") for tid, t, b, m in self.newly_turned]
+        self.newly_turned = []
+        return out
 
     def grid(self, t):
         """The history's grid times ending at ``t`` (n_hist,), oldest first."""
