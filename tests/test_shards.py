@@ -160,6 +160,37 @@ def test_merged_shards_are_the_serial_build_and_the_cache_skips_extraction(tmp_p
     assert cache.load(str(tmp_path), key) is None
 
 
+def test_a_turned_yaw_is_reported_from_the_scene_cache_too(tmp_path, ft_routes):
+    """A recording with a track whose psi_rad points backwards: the extraction warns (read_tracks)
+    and keeps the ids with the windows, and a cache hit, which reads no recording, warns again."""
+    import csv
+    import warnings
+
+    from particlepred.evaluation.shards import SceneTask, scene_task
+    from particlepred.scenes.selection import Criteria
+
+    src = data_dir() / "recorded_trackfiles" / FT / "vehicle_tracks_033.csv"
+    rows = list(csv.DictReader(open(src, newline="")))
+    tid = rows[0]["track_id"]
+    for r in rows:
+        if r["track_id"] == tid:
+            r["psi_rad"] = str(float(r["psi_rad"]) + np.pi)
+    path = tmp_path / "vehicle_tracks_033.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    task = SceneTask(str(path), ft_routes, Criteria(), str(tmp_path / "cache"))
+    for source in ("the recording", "the cache"):
+        with warnings.catch_warnings(record=True) as got:
+            warnings.simplefilter("always")
+            scenes = scene_task(task)
+        msgs = [str(x.message) for x in got if "yaw was turned" in str(x.message)]
+        assert len(msgs) == 1 and f"track(s) {tid}" in msgs[0], (source, msgs)
+        assert ("from the cache" in msgs[0]) == (source == "the cache")
+        assert scenes.meta["file_stats"]["vehicle_tracks_033"]["turned_yaw"] == [int(tid)]
+
+
 def test_scenes_command_with_a_cache_dir(tmp_path):
     base = ["scenes", "--data-dir", str(data_dir()), "--files", "033", "--cache-dir", str(tmp_path / "c")]
     _, a = _run(base + ["--out", str(tmp_path / "a.npz")], tmp_path / "a.json")

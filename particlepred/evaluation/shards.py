@@ -210,6 +210,13 @@ def scene_task(task):
     if name is not None:
         hit = cache.load(task.cache, name)
         if hit is not None:
+            turned = hit.meta["file_stats"][hit.meta["files"][0]].get("turned_yaw")
+            if turned:  # as read_tracks would have warned, had it read the recording
+                import warnings
+
+                warnings.warn(f"{task.path}: psi_rad points against the velocity for track(s) "
+                              f"{', '.join(str(t) for t in turned)}: their yaw was turned by pi (scenes from the cache)",
+                              stacklevel=2)
             return hit
     scenes = build_scenes([task.path], rs, task.criteria)
     if name is not None:

@@ -70,7 +70,9 @@ def build_scenes(files, routeset, criteria=Criteria(), progress=None):
             progress(name)
         rec = read_tracks(f).resample(step)
         wins, st, _ = select_windows(rec, routeset, c, cache)
-        stats[name] = st
+        # the tracks whose recorded yaw read_tracks turned round, kept with the windows so that a
+        # scene cache hit (which reads no recording) can still say so
+        stats[name] = dict(st, turned_yaw=[int(t) for t in rec.turned_yaw])
         starts = {tid: int(tr.frame[0]) // step for tid, tr in rec.tracks.items()}
         for w in wins:
             E, P, t0, fr = w["ego"], w["pred"], w["t0"], w["frame"]
