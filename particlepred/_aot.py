@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 
-MODULE = "particlepred._aot_kernels"
 _HERE = Path(__file__).resolve().parent
 # the digest covers this file too: its export list and signature codes are part of the build
 KERNEL_FILES = (_HERE / "geometry" / "_kernels.py", _HERE / "planning" / "_kernels.py", Path(__file__).resolve())
@@ -159,14 +158,13 @@ def kernels_for(module_file):
                 return fn
             from numba import njit
 
-            if "cache" not in _STATE:
-                _STATE["cache"] = {}
-            if module_file not in _STATE["cache"]:
+            cache = _STATE.setdefault("cache", {})
+            if module_file not in cache:
                 # before the first @njit: on a read-only install numba would otherwise refuse cache=True
                 from particlepred._numba_cache import cache_for
 
-                _STATE["cache"][module_file] = os.environ.get("PARTICLEPRED_AOT_BUILD") != "1" and cache_for(module_file)
-            out = njit(numba_types(codes), cache=_STATE["cache"][module_file])(fn)
+                cache[module_file] = os.environ.get("PARTICLEPRED_AOT_BUILD") != "1" and cache_for(module_file)
+            out = njit(numba_types(codes), cache=cache[module_file])(fn)
             out.codes = tuple(codes)
             return out
         return deco

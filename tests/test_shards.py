@@ -170,7 +170,8 @@ def test_a_turned_yaw_is_reported_from_the_scene_cache_too(tmp_path, ft_routes):
     from particlepred.scenes.selection import Criteria
 
     src = data_dir() / "recorded_trackfiles" / FT / "vehicle_tracks_033.csv"
-    rows = list(csv.DictReader(open(src, newline="")))
+    with open(src, newline="") as fh:
+        rows = list(csv.DictReader(fh))
     tid = rows[0]["track_id"]
     for r in rows:
         if r["track_id"] == tid:

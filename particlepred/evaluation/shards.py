@@ -212,11 +212,9 @@ def scene_task(task):
         if hit is not None:
             turned = hit.meta["file_stats"][hit.meta["files"][0]].get("turned_yaw")
             if turned:  # as read_tracks would have warned, had it read the recording
-                import warnings
+                from particlepred.io.tracks import warn_turned_yaw
 
-                warnings.warn(f"{task.path}: psi_rad points against the velocity for track(s) "
-                              f"{', '.join(str(t) for t in turned)}: their yaw was turned by pi (scenes from the cache)",
-                              stacklevel=2)
+                warn_turned_yaw(task.path, [str(t) for t in turned], " (scenes from the cache)")
             return hit
     scenes = build_scenes([task.path], rs, task.criteria)
     if name is not None:

@@ -32,6 +32,34 @@ HEADING_MIN_SPEED = 0.2
 YAW_CHECK_MIN_SPEED = 1.0
 
 
+def yaw_votes(psi, vxy, min_speed=YAW_CHECK_MIN_SPEED):
+    """(n_against, n_moving) of rows ``psi`` (...) with velocities ``vxy`` (..., 2): the rows
+    moving at ``min_speed`` or faster, and those of them whose yaw is more than 90° from their
+    velocity's direction."""
+    psi, vxy = np.asarray(psi, dtype=np.float64), np.asarray(vxy, dtype=np.float64)
+    moving = np.hypot(vxy[..., 0], vxy[..., 1]) >= min_speed
+    against = moving & (np.cos(psi - np.arctan2(vxy[..., 1], vxy[..., 0])) < 0)
+    return int(against.sum()), int(moving.sum())
+
+
+def points_backwards(n_against, n_moving, min_moving=1):
+    """The decision on :func:`yaw_votes`: at least ``min_moving`` moving rows, more than half
+    of them against their velocity."""
+    return n_moving >= min_moving and 2 * n_against > n_moving
+
+
+def turned_round(psi):
+    """``psi`` + π, in [−π, π)."""
+    return np.mod(np.asarray(psi, dtype=np.float64) + 2 * np.pi, 2 * np.pi) - np.pi
+
+
+def warn_turned_yaw(path, tracks, note=""):
+    """The one warning of the tracks (descriptions, e.g. ``"83 (144 of 144 moving rows)"``) of
+    recording ``path`` whose yaw was turned round; ``note`` is appended."""
+    warnings.warn(f"{path}: psi_rad points against the velocity for track(s) {', '.join(tracks)}: their yaw "
+                  f"was turned by pi{note}", stacklevel=3)
+
+
 def oriented_yaw(psi, vxy, min_speed=YAW_CHECK_MIN_SPEED):
     """``psi`` turned by π where it points backwards: where more than half of the rows moving at
     ``min_speed`` or faster have a yaw more than 90° from their velocity's direction, every row's
@@ -52,13 +80,10 @@ def oriented_yaw(psi, vxy, min_speed=YAW_CHECK_MIN_SPEED):
     >>> oriented_yaw(np.full(3, np.pi), v)[1:]
     (0, 2)
     """
-    psi, vxy = np.asarray(psi, dtype=np.float64), np.asarray(vxy, dtype=np.float64)
-    moving = np.hypot(vxy[..., 0], vxy[..., 1]) >= min_speed
-    against = moving & (np.cos(psi - np.arctan2(vxy[..., 1], vxy[..., 0])) < 0)
-    n_against, n_moving = int(against.sum()), int(moving.sum())
-    if 2 * n_against > n_moving:
-        psi = np.mod(psi + 2 * np.pi, 2 * np.pi) - np.pi  # psi + π, in [−π, π)
-    return psi, n_against, n_moving
+    psi = np.asarray(psi, dtype=np.float64)
+    n_against, n_moving = yaw_votes(psi, vxy, min_speed)
+    return (turned_round(psi) if points_backwards(n_against, n_moving) else psi), n_against, n_moving
+
 
 _NUMERIC = ("track_id", "frame_id", "timestamp_ms", "x", "y", "vx", "vy",
             "psi_rad", "length", "width")
@@ -326,7 +351,7 @@ def read_tracks(path: str | os.PathLike) -> Recording:
                                              f"({', '.join(sorted(kinds))})")
         col = {c: data[c][rows] for c in ("x", "y", "vx", "vy")}
         psi, against, moving = oriented_yaw(data["psi_rad"][rows], np.column_stack((col["vx"], col["vy"])))
-        if 2 * against > moving:
+        if points_backwards(against, moving):
             turned.append((track_id, against, moving))
         tracks[track_id] = Track(
             track_id=track_id,
@@ -341,7 +366,5 @@ def read_tracks(path: str | os.PathLike) -> Recording:
         )
     name = os.path.splitext(os.path.basename(path))[0]
     if turned:
-        warnings.warn(f"{path}: psi_rad points against the velocity for track(s) "
-                      + ", ".join(f"{t} ({a} of {m} moving rows)" for t, a, m in turned)
-                      + ": their yaw was turned by pi", stacklevel=2)
+        warn_turned_yaw(path, [f"{t} ({a} of {m} moving rows)" for t, a, m in turned])
     return Recording(name=name, path=path, dt=RAW_DT, tracks=tracks, turned_yaw=tuple(t for t, _, _ in turned))

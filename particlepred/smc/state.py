@@ -311,6 +311,14 @@ def _buffer_state(buf):
             "buffer.yaw_counts": np.array(list(buf.yaw_counts.values()), dtype=np.int64).reshape(-1, 2)}
 
 
+def _track_ids(rd, key):
+    """The JSON list of int or str track ids at ``key``."""
+    ids = rd.json(key)
+    if not isinstance(ids, list) or not all(isinstance(i, (int, str)) and not isinstance(i, bool) for i in ids):
+        raise DataError(f"state_dict: {key!r} must be a list of int or str track ids")
+    return ids
+
+
 def _read_buffer(rd):
     from collections import deque
 
@@ -326,9 +334,7 @@ def _read_buffer(rd):
         buf.meta = dict(c["meta"])
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"state_dict: 'buffer.config' is malformed ({type(exc).__name__}: {exc})") from None
-    ids = rd.json("buffer.ids")
-    if not isinstance(ids, list) or not all(isinstance(i, (int, str)) and not isinstance(i, bool) for i in ids):
-        raise DataError("state_dict: 'buffer.ids' must be a list of int or str track ids")
+    ids = _track_ids(rd, "buffer.ids")
     counts = rd.array("buffer.counts", np.int64, (len(ids),))
     m = int(counts.sum()) if len(counts) else 0
     if (counts < 1).any():
@@ -345,9 +351,7 @@ def _read_buffer(rd):
     jump = rd.number("buffer.jump")
     buf._jump = None if math.isnan(jump) else jump
     if "buffer.yaw_ids" in rd.sd:  # absent in a state saved before headings were checked
-        yaw_ids = rd.json("buffer.yaw_ids")
-        if not isinstance(yaw_ids, list) or not all(isinstance(i, (int, str)) and not isinstance(i, bool) for i in yaw_ids):
-            raise DataError("state_dict: 'buffer.yaw_ids' must be a list of int or str track ids")
+        yaw_ids = _track_ids(rd, "buffer.yaw_ids")
         yc = rd.array("buffer.yaw_counts", np.int64, (len(yaw_ids), 2))
         if (yc < 0).any() or (yc[:, 1] > yc[:, 0]).any():
             raise DataError("state_dict: 'buffer.yaw_counts' must be 0 <= backwards <= moving per track")

@@ -19,12 +19,11 @@ size <= 0, time not after the track's last) and drops that observation, so the s
 
 from __future__ import annotations
 
-import math
 from collections import deque
 
 import numpy as np
 
-from particlepred.io.tracks import YAW_CHECK_MIN_SPEED
+from particlepred.io.tracks import points_backwards, turned_round, yaw_votes
 from particlepred.limits import MAX_SPEED_MPS
 
 DT = 0.2
@@ -99,11 +98,12 @@ class ObservationBuffer:
                 buf.append(ob)
                 while buf and buf[0].t < ob.t - self.keep_s:
                     buf.popleft()
-                if math.hypot(ob.vx, ob.vy) >= YAW_CHECK_MIN_SPEED:  # counted over the track's life, not the buffer's
+                against, moving = yaw_votes(ob.heading, (ob.vx, ob.vy))
+                if moving:  # counted over the track's life, not the buffer's
                     before = self.yaw_turned(ob.track_id)
                     n = self.yaw_counts.setdefault(track_key(ob.track_id), [0, 0])
-                    n[0] += 1
-                    n[1] += math.cos(ob.heading - math.atan2(ob.vy, ob.vx)) < 0
+                    n[0] += moving
+                    n[1] += against
                     if not before and self.yaw_turned(ob.track_id):
                         self.newly_turned.append((ob.track_id, ob.t, n[1], n[0]))
         return None if problem is None else f"track {ob.track_id} at t={ob.t}: {problem}"
@@ -114,7 +114,7 @@ class ObservationBuffer:
         from their velocity. One decision per track, as :func:`~particlepred.io.tracks.oriented_yaw`
         makes for a recorded track: a vehicle that waits or briefly reverses keeps it."""
         n = self.yaw_counts.get(track_key(track_id))
-        return bool(n is not None and n[0] >= YAW_MIN_MOVING and 2 * n[1] > n[0])
+        return n is not None and points_backwards(n[1], n[0], YAW_MIN_MOVING)
 
     def take_turned(self):
         """The flags' messages, (track id, t, message), of the tracks whose heading was turned
@@ -143,7 +143,7 @@ class ObservationBuffer:
         vals = np.array([(o.x, o.y, o.vx, o.vy) for o in obs])
         psi = np.fromiter((o.heading for o in obs), np.float64, len(obs))
         if self.yaw_turned(track_id):  # its heading points backwards (see add): turned round
-            psi = np.mod(psi + 2 * np.pi, 2 * np.pi) - np.pi
+            psi = turned_round(psi)
         out, out_psi, used = np.full((len(times), 4), np.nan), np.full(len(times), np.nan), set()
         for k, tau in enumerate(times):
             j = int(np.argmin(np.abs(ts - tau)))
