@@ -19,7 +19,7 @@ or reorders floating-point operations, so their results are bit-identical (``tes
 An ahead-of-time function checks nothing about its arguments (a float32 array where float64
 is declared reads garbage or crashes the interpreter), so each exported kernel is wrapped in a
 check of every argument against its signature that raises ``TypeError`` as numba's dispatcher
-would; it costs about 7 µs a call of 8 arguments.
+would; it costs about 2 µs a call of 8 arguments.
 
 Signatures are written as codes (``"R2"``: a C-contiguous read-only float64 2-D array; ``"W1"``:
 a writable one; ``"I1"``: read-only int64 1-D; ``"f8"``, ``"i8"``: scalars) so that this module
@@ -40,7 +40,7 @@ _HERE = Path(__file__).resolve().parent
 # the digest covers this file too: its export list and signature codes are part of the build
 KERNEL_FILES = (_HERE / "geometry" / "_kernels.py", _HERE / "planning" / "_kernels.py", Path(__file__).resolve())
 # the exported entry points (the kernels Python calls); the others are helpers they inline
-EXPORTS = {"particlepred.geometry._kernels": ("_frenet_into", "_cartesian_into", "_dtw_into"),
+EXPORTS = {"particlepred.geometry._kernels": ("_frenet_into", "_cartesian_into", "_dtw_into", "_windowed_dtw_into"),
            "particlepred.planning._kernels": ("_derivs_into", "_values_into")}
 
 _STATE = {}
@@ -91,29 +91,35 @@ def numba_types(codes):
     return tuple(table[c] for c in codes)
 
 
+class _Refused(Exception):
+    """An argument a check refuses; :func:`guarded` turns it into the TypeError that names it."""
+
+
 def _array_check(code):
     ndim, writable = int(code[1]), code[0] == "W"
     dtype = np.dtype(np.int64 if code[0] == "I" else np.float64)
 
-    def check(a, where):
-        if not (isinstance(a, np.ndarray) and a.dtype == dtype and a.ndim == ndim and a.flags.c_contiguous
-                and a.flags.aligned and (a.flags.writeable or not writable)):
-            got = (f"{'read-only ' if isinstance(a, np.ndarray) and not a.flags.writeable else ''}"
-                   f"{a.dtype}[{a.ndim}-D, {'C' if a.flags.c_contiguous else 'strided'}"
-                   f"{'' if a.flags.aligned else ', misaligned'}]"
-                   if isinstance(a, np.ndarray) else type(a).__name__)
-            raise TypeError(f"{where}: expected a C-contiguous {'writable ' if writable else ''}{dtype} array "
-                            f"of {ndim} dimension(s), got {got}")
-        return a
+    def check(a):
+        # the common case in as few attribute reads as it takes (``a.flags`` builds an object)
+        if isinstance(a, np.ndarray) and a.dtype == dtype and a.ndim == ndim:
+            fl = a.flags
+            if fl.c_contiguous and fl.aligned and (fl.writeable or not writable):
+                return a
+        got = (f"{'read-only ' if isinstance(a, np.ndarray) and not a.flags.writeable else ''}"
+               f"{a.dtype}[{a.ndim}-D, {'C' if a.flags.c_contiguous else 'strided'}"
+               f"{'' if a.flags.aligned else ', misaligned'}]"
+               if isinstance(a, np.ndarray) else type(a).__name__)
+        raise _Refused(f"expected a C-contiguous {'writable ' if writable else ''}{dtype} array "
+                       f"of {ndim} dimension(s), got {got}")
     return check
 
 
 def _scalar_check(code):
     want = "a real number" if code == "f8" else "an integer"
 
-    def check(a, where):
+    def check(a):
         if isinstance(a, np.ndarray):
-            raise TypeError(f"{where}: expected {want}, got an array of shape {a.shape}")
+            raise _Refused(f"expected {want}, got an array of shape {a.shape}")
         try:
             if code == "i8":
                 return operator.index(a)  # ints and numpy integers, not floats
@@ -121,19 +127,28 @@ def _scalar_check(code):
                 return float(a)
         except (TypeError, ValueError, OverflowError):
             pass
-        raise TypeError(f"{where}: expected {want}, got {type(a).__name__}")
+        raise _Refused(f"expected {want}, got {type(a).__name__}")
     return check
 
 
 def guarded(compiled, fn, codes):
     """``compiled`` (an ahead-of-time function) behind a check of its arguments against ``codes``."""
     checks = [_scalar_check(c) if c in ("f8", "i8") else _array_check(c) for c in codes]
-    name = fn.__name__
+    name, n = fn.__name__, len(checks)
 
     def call(*args):
-        if len(args) != len(checks):
-            raise TypeError(f"{name}: takes {len(checks)} arguments, got {len(args)}")
-        return compiled(*[chk(a, f"{name} argument {i}") for i, (chk, a) in enumerate(zip(checks, args))])
+        if len(args) != n:
+            raise TypeError(f"{name}: takes {n} arguments, got {len(args)}")
+        try:
+            checked = [chk(a) for chk, a in zip(checks, args)]
+        except _Refused:
+            for i, (chk, a) in enumerate(zip(checks, args)):  # which one: only on the way to the error
+                try:
+                    chk(a)
+                except _Refused as exc:
+                    raise TypeError(f"{name} argument {i}: {exc}") from None
+            raise
+        return compiled(*checked)
 
     call.__name__, call.__qualname__, call.__doc__, call.__module__ = name, fn.__qualname__, fn.__doc__, fn.__module__
     call.py_func, call.codes, call.ahead_of_time = fn, tuple(codes), True

@@ -29,9 +29,9 @@ process until its cache is written, and that compilation was most of a cold star
   a read-only path with read-only points and the packed route set's writable arrays each
   compiled the Frenet kernel again;
 - one Frenet kernel (:func:`_frenet_into`) serves a single path, a whole route set and the
-  DTW's candidates, and :func:`windowed_dtw_all` is Python around it and the DTW kernel (its
-  loop over ~10 candidates costs tens of microseconds a step; as a kernel of its own it took
-  most of a second to compile);
+  DTW's candidates; :func:`windowed_dtw_all` calls it, then one kernel for the DTWs of all
+  candidates (:func:`_windowed_dtw_into`), which indexes the packed vertices in place instead
+  of slicing them;
 - the kernels allocate nothing: the public functions allocate the outputs with numpy and
   call a ``_..._into`` kernel, because every numpy allocation inside a kernel compiles an
   ``np.empty`` per dimension. Likewise no ``np.searchsorted``, ``min``, ``max``, reductions
@@ -250,22 +250,23 @@ def to_cartesian(P, S, TH, s, d):
     return out, head
 
 
-@kernel("R2", "R2", "W1", "W1")
-def _dtw_into(q, r, prev, cur):
-    """:func:`subsequence_dtw` with scratch rows ``prev`` and ``cur`` (at least m long)."""
+@kernel("R2", "R2", "i8", "i8", "W1", "W1")
+def _dtw_rows(q, r, j0, j1, prev, cur):
+    """:func:`subsequence_dtw` of ``q`` against the rows ``j0 .. j1 - 1`` of ``r`` (at least
+    one), with scratch rows ``prev`` and ``cur`` (at least ``j1 - j0`` long)."""
     n = q.shape[0]
-    m = r.shape[0]
+    m = j1 - j0
     for j in range(m):
-        ex = q[0, 0] - r[j, 0]
-        ey = q[0, 1] - r[j, 1]
+        ex = q[0, 0] - r[j0 + j, 0]
+        ey = q[0, 1] - r[j0 + j, 1]
         prev[j] = math.sqrt(ex * ex + ey * ey)
     for i in range(1, n):
         running = np.inf
         for j in range(m):
             if prev[j] < running:
                 running = prev[j]
-            ex = q[i, 0] - r[j, 0]
-            ey = q[i, 1] - r[j, 1]
+            ex = q[i, 0] - r[j0 + j, 0]
+            ey = q[i, 1] - r[j0 + j, 1]
             cur[j] = math.sqrt(ex * ex + ey * ey) + running
         for j in range(m):
             prev[j] = cur[j]
@@ -274,6 +275,52 @@ def _dtw_into(q, r, prev, cur):
         if prev[j] < out:
             out = prev[j]
     return out / n
+
+
+@kernel("R2", "R2", "W1", "W1")
+def _dtw_into(q, r, prev, cur):
+    """:func:`subsequence_dtw` with scratch rows ``prev`` and ``cur`` (at least m long)."""
+    return _dtw_rows(q, r, 0, r.shape[0], prev, cur)
+
+
+@kernel("R1", "i8", "i8", "f8")
+def _bisect_left_in(S, a, b, v):
+    """``a + np.searchsorted(S[a:b], v)`` for sorted ``S[a:b]``, NaN ordered last."""
+    lo = a
+    hi = b
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if S[mid] < v or v != v:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@kernel("R2", "R1", "I1", "I1", "R2", "R1", "R1", "R1", "W1", "W1", "W1", "W2")
+def _windowed_dtw_into(P, S, lo, hi, q, start, stop, top, out, prev, cur, two):
+    """out[k]: the DTW of ``q`` against path k's vertices ``P[lo[k]:hi[k]]`` whose arc lengths
+    lie in [start[k], stop[k]], with one vertex more on each side (:func:`windowed_dtw_all`).
+    Fewer than two such vertices: the path's ends if the query lies before it (``top[k]``,
+    its largest arc length, < 0), else its last segment, written into the scratch ``two``."""
+    for k in range(lo.shape[0]):
+        a = lo[k]
+        b = hi[k]
+        i0 = _bisect_left_in(S, a, b, start[k]) - 1
+        i1 = _bisect_left_in(S, a, b, stop[k]) + 1
+        if i0 < a:
+            i0 = a
+        if i1 > b:
+            i1 = b
+        if i1 - i0 >= 2:
+            out[k] = _dtw_rows(q, P, i0, i1, prev, cur)
+        else:
+            first = a if top[k] < 0 else b - 2
+            two[0, 0] = P[first, 0]
+            two[0, 1] = P[first, 1]
+            two[1, 0] = P[b - 1, 0]
+            two[1, 1] = P[b - 1, 1]
+            out[k] = _dtw_rows(q, two, 0, 2, prev, cur)
 
 
 def subsequence_dtw(q, r):
@@ -305,8 +352,9 @@ def windowed_dtw_all(P, S, TH, off, q, cand, margin):
     the query's arc-length span; inf elsewhere (as :func:`~particlepred.geometry.
     route_posterior.dtw_distances`, which calls it).
 
-    Python around two kernels: called once a step on ~10 candidates, its loop costs tens of
-    microseconds, while as one kernel it compiled for most of a second on a fresh install.
+    Two kernels: the query's projection on every candidate, then the windowed DTWs of all of
+    them in one call (a Python loop over the ~10-20 candidates cost about 0.25 ms a call, two
+    calls a filter step).
     """
     out = np.full(off.shape[0] - 1, np.inf)
     routes = np.flatnonzero(cand)
@@ -317,17 +365,11 @@ def windowed_dtw_all(P, S, TH, off, q, cand, margin):
     lo, hi = off[routes], off[routes + 1]
     sq = np.empty((routes.size, len(q)))
     _frenet_into(P, S, TH, lo, hi, q, sq, np.empty_like(sq))
-    prev, cur = np.empty(max(len(P), 2)), np.empty(max(len(P), 2))  # fit any one path's vertices
     # the query's arc-length span on each path (NaN if any projection is), widened by the margin
     top = sq.max(1)
-    span = np.stack([sq.min(1) - margin, top + margin], 1)
-    for r, a, b, s_top, s_span in zip(routes.tolist(), lo.tolist(), hi.tolist(), top.tolist(), span):
-        i0, i1 = np.searchsorted(S[a:b], s_span).tolist()
-        i0, i1 = max(i0 - 1, 0), min(i1 + 1, b - a)
-        if i1 - i0 >= 2:
-            ref = P[a + i0:a + i1]
-        else:
-            # two vertices: the path's ends if the query lies before it, else its last segment
-            ref = np.array([P[a] if s_top < 0 else P[b - 2], P[b - 1]])
-        out[r] = _dtw_into(q, ref, prev, cur)
+    got = np.empty(routes.size)
+    n_scratch = max(int((hi - lo).max()), 2)  # fit any one path's vertices
+    _windowed_dtw_into(P, S, lo, hi, np.ascontiguousarray(q, dtype=np.float64), sq.min(1) - margin, top + margin,
+                       top, got, np.empty(n_scratch), np.empty(n_scratch), np.empty((2, 2)))
+    out[routes] = got
     return out
