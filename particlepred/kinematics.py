@@ -66,7 +66,7 @@ def _cached_gains(cfg, n_obs):
     return _GAINS[key]
 
 
-def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig()):
+def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig(), max_curvature=None):
     """Filter each history with the CA Kalman filter and extrapolate it.
 
     Parameters
@@ -75,6 +75,9 @@ def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig()):
     v_first : ndarray, shape (W, 2)
         Velocity at the first history point (initial state; acceleration starts at 0).
     n_future : int
+    max_curvature : float, optional
+        Bound the filtered state's turn first (:func:`bound_turn`); None, the KF-CA baseline,
+        extrapolates the state as filtered.
 
     Returns
     -------
@@ -90,6 +93,8 @@ def kf_ca(hist_xy, v_first, n_future, cfg=KFConfig()):
     """
     F, Hm, _ = _cached_gains(cfg, hist_xy.shape[1])
     x = kf_state(hist_xy, v_first, cfg)
+    if max_curvature is not None:
+        x = bound_turn(x, max_curvature)
     out = np.empty((len(x), n_future, 2))
     for k in range(n_future):
         x = x @ F.T
@@ -123,6 +128,45 @@ def kf_state(hist_xy, v_first, cfg=KFConfig()):
         x = x @ F.T
         x = x + (hist_xy[:, k] - x @ Hm.T) @ gains[k - 1].T
     return x
+
+
+TURN_MIN_SPEED = 0.5
+"""m/s: below it :func:`bound_turn` leaves a state as it is (the direction of travel, and so
+what is "across" it, is not yet settled)."""
+
+
+def bound_turn(state, max_curvature, min_speed=TURN_MIN_SPEED):
+    """KF states (W, 6) whose acceleration across the velocity is at most ``max_curvature``·v².
+
+    A car's path curves no tighter than its turning circle, so the lateral acceleration of a
+    moving car is v²κ with |κ| ≤ κ_max. The KF's acceleration comes from second differences of
+    six positions; on a vehicle pulling away from a standstill it can point far across the
+    motion (on the test recording vehicle_tracks_032, track 102 at 2.4 m/s: 5.1 m/s² across, a
+    1 m turning radius), and a constant-acceleration extrapolation of it then swerves metres off
+    within a second. The component across the velocity is clipped to ±κ_max v² where the speed
+    is at least ``min_speed``; the component along it, and every state already within the
+    bound, are left bit for bit as they were.
+
+    Examples
+    --------
+    >>> x = np.array([[0.0, 2.0, 0.0, 0.0, 0.0, 5.0]])  # 2 m/s along x, 5 m/s² across
+    >>> bound_turn(x, 0.2)[0, [2, 5]].tolist()  # 0.2 · 2² = 0.8 m/s² across
+    [0.0, 0.8]
+    """
+    x = np.asarray(state, dtype=np.float64)
+    v, acc = x[:, [1, 4]], x[:, [2, 5]]
+    speed = np.hypot(v[:, 0], v[:, 1])
+    t = v / np.maximum(speed, 1e-12)[:, None]
+    n = np.stack([-t[:, 1], t[:, 0]], -1)
+    along, across = (acc * t).sum(-1), (acc * n).sum(-1)
+    lim = max_curvature * speed**2
+    fix = (speed >= min_speed) & (np.abs(across) > lim)
+    if not fix.any():
+        return x
+    out = x.copy()
+    bounded = along[fix, None] * t[fix] + (np.sign(across[fix]) * lim[fix])[:, None] * n[fix]
+    out[fix, 2], out[fix, 5] = bounded[:, 0], bounded[:, 1]
+    return out
 
 
 def tune_kf(hist_xy, v_first, fut_xy, grid_q=(0.3, 1.0, 3.0, 10.0, 30.0, 100.0), grid_r=(0.005, 0.01, 0.02, 0.05, 0.1, 0.2)):

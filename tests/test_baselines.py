@@ -120,3 +120,46 @@ def test_ctra_caps_the_curvature_at_a_crawl_and_turns_left_for_a_left_accelerati
 def test_ctra_refuses_a_misshapen_state():
     with pytest.raises(ValueError, match=r"\(W, 6\)"):
         ctra(np.zeros(6), 5)
+
+
+def test_bound_turn_clips_only_the_lateral_acceleration_of_moving_states():
+    from particlepred.kinematics import bound_turn
+
+    x = np.array([[0.0, 2.0, 1.0, 0.0, 0.0, 5.0],   # 2 m/s, 5 m/s² across: a 0.8 m turning radius
+                  [0.0, 2.0, 1.0, 0.0, 0.0, -0.5],  # 0.5 m/s² across: within 0.2 · 2² = 0.8
+                  [0.0, 0.3, 0.0, 0.0, 0.0, 3.0],   # 0.3 m/s: below the speed the bound applies at
+                  [0.0, 0.0, 1.0, 0.0, 0.0, 1.0]])  # at rest
+    out = bound_turn(x, MAX_CURVATURE)
+    np.testing.assert_array_equal(out[0], [0.0, 2.0, 1.0, 0.0, 0.0, MAX_CURVATURE * 4.0])  # along kept, across clipped
+    np.testing.assert_array_equal(out[1:], x[1:])  # bit for bit where the bound does not bind
+    # the same in any direction: a rotated state is clipped to the rotated bound, sign kept
+    c, s = np.cos(2.0), np.sin(2.0)
+    R = np.array([[c, -s], [s, c]])
+    v, a = R @ [2.0, 0.0], R @ [1.0, -5.0]
+    got = bound_turn(np.array([[0.0, v[0], a[0], 0.0, v[1], a[1]]]), MAX_CURVATURE)[0, [2, 5]]
+    np.testing.assert_allclose(got, R @ [1.0, -MAX_CURVATURE * 4.0], atol=1e-12)
+
+
+def test_kf_ca_with_a_turn_bound_stays_on_a_car_path_and_changes_nothing_else():
+    t = 0.2 * np.arange(6)
+    straight = np.column_stack([3 * t, 0 * t])
+    # a history that swerves at the end: its filtered state turns far tighter than a car can
+    swerve = straight + np.array([[0, 0]] * 4 + [[0, 0.15], [0, 0.6]])
+    hist = np.stack([straight, swerve])
+    v0 = np.array([[3.0, 0.0], [3.0, 0.0]])
+    cfg = KFConfig(q=100.0, r=0.005)
+    free, bounded = kf_ca(hist, v0, 5, cfg), kf_ca(hist, v0, 5, cfg, max_curvature=MAX_CURVATURE)
+    np.testing.assert_array_equal(bounded[0], free[0])  # the straight one is within the bound
+    x = kf_state(hist, v0, cfg)[1]
+    across = (x[1] * x[5] - x[4] * x[2]) / np.hypot(x[1], x[4])
+    assert abs(across) / (x[1] ** 2 + x[4] ** 2) > 1.5 * MAX_CURVATURE  # the filter's own state: tighter than a car turns
+    # the bounded prior is the CA extrapolation of the bounded state, whose turn is a car's
+    from particlepred.kinematics import bound_turn
+
+    xb = bound_turn(x[None], MAX_CURVATURE)[0]
+    across_b = (xb[1] * xb[5] - xb[4] * xb[2]) / np.hypot(xb[1], xb[4])
+    np.testing.assert_allclose(abs(across_b) / (xb[1] ** 2 + xb[4] ** 2), MAX_CURVATURE, rtol=1e-12)
+    dt = 1.0
+    np.testing.assert_allclose(bounded[1, -1], [xb[0] + xb[1] * dt + 0.5 * xb[2] * dt**2,
+                                                xb[3] + xb[4] * dt + 0.5 * xb[5] * dt**2], atol=1e-9)
+    assert abs(bounded[1, -1, 1] - free[1, -1, 1]) > 0.5  # the swerve no longer carries on

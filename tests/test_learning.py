@@ -235,6 +235,7 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     ("cvae", "n_future", "5", "n_future must be int"), ("cvae", "dropout", float("nan"), "dropout"),
     ("cvae", "bogus", 1, "unknown field 'bogus'"), ("kf", "dt", float("nan"), "dt must be"),
     ("kf", "q", "30", "q must be"), ("kf", "r", -0.1, "r must be"), ("kf", None, None, "two filters"),
+    *[("top", "prior_max_curvature", v, "prior_max_curvature must be") for v in (-0.1, 0.0, "0.2", 11.0, float("nan"))],
 ])
 def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_path, where, key, value, match):
     pred, _ = tiny
@@ -244,6 +245,8 @@ def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_p
     cfg = json.loads((folder / "config.json").read_text())
     if where == "cvae":
         cfg["cvae"][key] = value
+    elif where == "top":
+        cfg[key] = value
     elif key is None:
         cfg["kf"] = cfg["kf"][:1]  # a one-entry KF list
     else:
@@ -320,3 +323,44 @@ def test_the_torch_free_weights_check_refuses_what_the_loader_refuses(tiny, tmp_
                       lambda: CVAEPredictor.load(folder)):
             with pytest.raises(DataError, match=match):
                 check()
+
+
+def test_the_prior_turn_bound_round_trips_and_bounds_only_the_prior(tiny, tmp_path, embedded, ft_routes):
+    from particlepred.kinematics import MAX_CURVATURE, bound_turn, kf_state
+    from particlepred.learning.features import kf_prior
+
+    pred, _ = tiny
+    _, va = embedded
+    assert pred.prior_max_curvature is None  # trained without one: its prior is the plain KF-CA
+    np.testing.assert_array_equal(pred.prior(va, 1), kf_prior(va, 1, pred.n_future, pred.kf)[0])
+    free = pred.batch(va, ft_routes, "truth", targets=False).prior_sd
+    pred.save(tmp_path / "m")
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    cfg["prior_max_curvature"] = MAX_CURVATURE
+    (tmp_path / "m" / "config.json").write_text(json.dumps(cfg))
+    hand_made(tmp_path / "m")
+    back = CVAEPredictor.load(tmp_path / "m")
+    assert back.prior_max_curvature == MAX_CURVATURE
+    batch = back.batch(va, ft_routes, "truth", targets=False)
+    a, H = va.arrays, va.n_hist
+    n_moved = 0
+    for j, role in enumerate(("pred", "ego")):
+        x = kf_state(a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0], back.kf[j])
+        moved = np.any(bound_turn(x, MAX_CURVATURE) != x, axis=1)
+        n_moved += int(moved.sum())
+        plain, bounded = kf_prior(va, j, back.n_future, back.kf)[0], back.prior(va, j)
+        np.testing.assert_array_equal(bounded[~moved], plain[~moved])  # bit for bit where the bound does not bind
+        assert np.all(np.any(bounded[moved] != plain[moved], axis=(1, 2)))
+        # the batch's prior (in the frame) is the model's prior: the same windows differ
+        np.testing.assert_array_equal(batch.prior_sd[~moved, j], free[~moved, j])
+        assert np.all(np.any(batch.prior_sd[moved, j] != free[moved, j], axis=(1, 2)))
+    assert n_moved > 0  # the recording holds states the bound binds
+
+
+def test_the_shipped_defaults_bound_their_prior_turn_and_the_references_do_not():
+    from particlepred.kinematics import MAX_CURVATURE
+
+    for name in ("cvae-ft-1s", "cvae-ft-3s"):
+        assert json.loads((models_dir() / name / "config.json").read_text())["prior_max_curvature"] == MAX_CURVATURE
+    for name in ("cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
+        assert "prior_max_curvature" not in json.loads((models_dir() / name / "config.json").read_text())

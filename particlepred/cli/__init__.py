@@ -62,6 +62,9 @@ def build_parser():
                    help="with --tracker-noise: training holds this many copies of the clean windows, each with its own tracked copy")
     p.add_argument("--noise-aware", action="store_true",
                    help="with --tracker-noise: a KF prior per reported position uncertainty, and that uncertainty as an input")
+    p.add_argument("--prior-max-curvature", type=_float_in(1e-3, 10.0),
+                   help="bound the prior's filtered turn to this path curvature (1/m; a car's is at most about 0.2), "
+                        "in training and in the saved model (default: the plain KF-CA prior)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

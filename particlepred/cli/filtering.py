@@ -108,7 +108,6 @@ def cmd_fit_regime(args):
     from particlepred._atomic import atomic_path
     from particlepred.evaluation.filter_eval import evaluate_filter
     from particlepred.io import scenario_paths, select_files
-    from particlepred.learning.features import kf_prior
     from particlepred.learning.predictor import CVAEPredictor
     from particlepred.planning.irl import CostModel
     from particlepred.stats import rms_per_axis
@@ -124,7 +123,7 @@ def cmd_fit_regime(args):
     if sc.n_windows == 0:
         raise ParticlepredError("no interacting pairs in the selected recordings")
     a, H, F = sc.arrays, sc.n_hist, pred.n_future
-    sigma = rms_per_axis(kf_prior(sc, 0, F, pred.kf, pred.noise_prior)[0], a["pred_xy"][:, H : H + F])
+    sigma = rms_per_axis(pred.prior(sc, 0), a["pred_xy"][:, H : H + F])  # the null's spread about its mean
     scale = fit_scale(cost, sc, rs)  # the rational density's spread, calibrated like the null's
     grid = (0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05)
     # INTERACTION's positions are smoothed: 1 mm of observation noise, added to any tracker's own

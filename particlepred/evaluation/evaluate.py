@@ -92,7 +92,8 @@ def cvae_rows(predictor, scenes, routeset, n_samples=100, seed=0):
     gen = torch.Generator().manual_seed(int(ss[CVAE_STREAM].generate_state(1)[0]))
     out = predictor.sample(batch, routeset, n_samples, gen)
     gt, now, psi0, dims = _futures(scenes, F)
-    # the model's own prior: its KF, or with a noise prior the KF of each window's level
+    # the KF-CA baseline: the model's own KF (with a noise prior, that of each window's level),
+    # its filtered state extrapolated as it is (the model's prior may bound its turn: predictor.prior)
     kf = {r: kf_prior(scenes, j, F, predictor.kf, predictor.noise_prior)[0] for j, r in enumerate(ROLES)}
     cv = {r: constant_velocity(now[r], a[f"{r}_v"][:, H - 1], F) for r in ROLES}
     xy = out["xy"]

@@ -6,6 +6,7 @@ import json
 import os
 
 from particlepred._atomic import atomic_path
+from particlepred.kinematics import TURN_MIN_SPEED
 
 
 def _rmse_rows(result):
@@ -48,6 +49,20 @@ def _probabilistic_rows(result):
 CHECKSUMS = "## Checksums\n\n`SHA256SUMS` beside this card holds the SHA-256 of each of the artifact's files (`sha256sum -c SHA256SUMS` checks them by hand). Loading checks it and refuses a modified file in one line; `PARTICLEPRED_ALLOW_MODIFIED=1` (or `allow_modified=True` in the API) loads it with a warning, the schema checks still in force. The savers keep it up to date.\n"
 
 
+def _turn_bound_lines(predictor):
+    """The card's line on the prior's turn bound, where the model has one."""
+    k = predictor.prior_max_curvature
+    if k is None:
+        return []
+    trained = predictor.meta.get("train_config", {}).get("prior_max_curvature") == k
+    return [f"- the prior's turn is bounded: each filtered state's acceleration across its velocity is clipped to "
+            f"±κ v² with κ = {k:g} 1/m (a {1 / k:g} m turning circle) at {TURN_MIN_SPEED:g} m/s and faster (`bound_turn` in "
+            "`particlepred/kinematics.py`), "
+            + ("in training and at inference" if trained else
+               "at inference: the weights were trained on the plain KF-CA prior, and `prior_max_curvature` was "
+               "added to `config.json` afterwards")]
+
+
 def write_card(folder, predictor, result=None, eval_command=None, name=None):
     """(Re)write ``folder/README.md``; with ``result`` (from ``evaluate``) it includes the metrics.
     ``name`` titles the card (default: the folder's name; a staged folder passes the final one)."""
@@ -81,6 +96,7 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
            f"of its level (pred: {', '.join(f'q {k.q:g} r {k.r:g}' for k in predictor.noise_prior.kf[0])}); "
            "the std is an input, and the residuals are normalised per level (`NoisePrior` in "
            "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None else []),
+        *_turn_bound_lines(predictor),
         f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
         "",
         "Reproduce:",

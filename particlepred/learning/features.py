@@ -145,25 +145,28 @@ def choose_frames(scenes, routeset, routes="truth"):
     return rts, s0, probs
 
 
-def kf_prior(scenes, j, n_future, kf, noise=None):
+def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None):
     """The KF-CA prior of role ``j`` (0 pred, 1 ego) in x, y (W, F, 2), and each window's
     uncertainty level (W,) (None without a :class:`NoisePrior`): the one KF ``kf[j]``, or the
-    level's own."""
+    level's own. ``max_curvature`` bounds each filtered state's turn before it is extrapolated
+    (:func:`~particlepred.kinematics.bound_turn`: a model's prior,
+    :attr:`~particlepred.learning.predictor.CVAEPredictor.prior_max_curvature`); None gives the
+    KF-CA baseline."""
     role = ROLES[j]
     a, H = scenes.arrays, scenes.n_hist
     xy, v0 = a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0]
     if noise is None:
-        return kf_ca(xy, v0, n_future, kf[j]), None
+        return kf_ca(xy, v0, n_future, kf[j], max_curvature), None
     level = noise.index(pos_std(scenes, role))
     prior = np.zeros((len(xy), n_future, 2))
     for lv in np.unique(level):
         m = level == lv
-        prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv])
+        prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv], max_curvature)
     return prior, level
 
 
 def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True,
-                surroundings=True, noise=None):
+                surroundings=True, noise=None, max_curvature=None):
     """Features, prior and (if the future is in ``scenes``) targets for every window.
 
     Parameters
@@ -182,6 +185,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         Build the surrounding-vehicle features (a model without them gets empty ones).
     noise : NoisePrior, optional
         A prior per uncertainty level (in place of ``kf``) and the uncertainty as an input.
+    max_curvature : float, optional
+        The prior's bound on each state's turn (:func:`kf_prior`).
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -194,7 +199,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     for j, role in enumerate(ROLES):
         xy, psi = a[f"{role}_xy"], a[f"{role}_psi"]
         now, psi0 = xy[:, H - 1], psi[:, H - 1]
-        prior, level = kf_prior(scenes, j, F, kf, noise)
+        prior, level = kf_prior(scenes, j, F, kf, noise, max_curvature)
         if noise is not None:
             levels[:, j], std = level, pos_std(scenes, role)
         s_now = np.zeros(W)

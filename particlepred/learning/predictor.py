@@ -23,7 +23,7 @@ from particlepred.errors import DataError
 from particlepred.learning.calibration import Calibration
 from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, check_state, read_config
 from particlepred.learning.cvae import CVAE, CVAEConfig
-from particlepred.learning.features import ROLES, NoisePrior, build_batch
+from particlepred.learning.features import ROLES, NoisePrior, build_batch, kf_prior
 
 
 class CVAEPredictor:
@@ -70,7 +70,22 @@ class CVAEPredictor:
         if dt is not None and abs(float(dt) - self.kf[0].dt) > 1e-9:
             raise DataError(f"the scenes step {float(dt):g} s, the model {self.kf[0].dt:g} s: resample them or use a model of their step")
         return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
-                           surroundings=self.model.config.use_surr, noise=self.noise_prior)
+                           surroundings=self.model.config.use_surr, noise=self.noise_prior,
+                           max_curvature=self.prior_max_curvature)
+
+    @property
+    def prior_max_curvature(self):
+        """The bound (1/m) on the turn of the prior's filtered states
+        (:func:`~particlepred.kinematics.bound_turn`), or None (a model saved without one: its
+        prior is the plain KF-CA extrapolation)."""
+        return self.meta.get("prior_max_curvature")
+
+    def prior(self, scenes, j):
+        """This model's prior of role ``j`` (0 pred, 1 ego) for every window of ``scenes``,
+        in x, y (W, F, 2): its KF (of each window's uncertainty level, with a noise prior),
+        its turn bounded. The KF-CA baseline is :func:`~particlepred.learning.features.kf_prior`
+        without the bound."""
+        return kf_prior(scenes, j, self.n_future, self.kf, self.noise_prior, self.prior_max_curvature)[0]
 
     def y_scale(self, batch):
         """The residual scale of each window (W, 2, F, 2)."""

@@ -38,6 +38,9 @@ class TrainConfig:
     use_surr: bool = CVAEConfig.use_surr
     frames: str = "posterior"
     noise_aware: bool = False  # a prior per tracker uncertainty level, and the level as an input
+    # the prior's bound on a filtered state's turn (1/m, kinematics.bound_turn); None: the plain
+    # KF-CA, as the shipped models were trained
+    prior_max_curvature: float | None = None
 
 
 def _tune_kfs(scenes, n_future):
@@ -96,8 +99,9 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     # The frames of inference (routes from the 1 s history), not the driven routes: the
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
-    tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise)
-    va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise)
+    k_max = config.prior_max_curvature
+    tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max)
+    va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max)
     x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6
     if noise is None:
         y_std = tr.target.std(0) + 1e-3
@@ -109,6 +113,8 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
                           beta=config.beta, dropout=config.dropout, use_surr=config.use_surr)
     model = CVAE(cvae_cfg)
     extra = {} if noise is None else {"noise_prior": noise.as_dict()}
+    if k_max is not None:
+        extra["prior_max_curvature"] = float(k_max)
     pred = CVAEPredictor(model, x_mean, x_std, y_std, kf, extra)
     Xt, St, Mt = pred.tensors(tr)
     Yt = torch.as_tensor(tr.target / pred.y_scale(tr), dtype=torch.float32)

@@ -223,12 +223,10 @@ class PairModel:
         controls, warm-starts them), its Laplace density, mixed by the route posterior."""
         warm = warm or {}
         if self.rational_kind == "null":  # the frame route's problem only: it prices the draws
-            from particlepred.learning.features import kf_prior
-
             (p,), _ = self.cost_model.problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route],
                                                demos=False)
             # the CVAE's own pred prior (with a noise prior, the KF of this history's level)
-            mean = kf_prior(one.take(np.array([0])), 0, self.n_future, self.predictor.kf, self.predictor.noise_prior)[0][0]
+            mean = self.predictor.prior(one.take(np.array([0])), 0)[0]
             s, d = self.routeset.paths[route].to_frenet(mean[None])
             return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
                             self.mpc.state_costs(s, d, p, terms="safety"), {})
