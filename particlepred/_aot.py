@@ -91,8 +91,10 @@ def numba_types(codes):
     return tuple(table[c] for c in codes)
 
 
-class _Refused(Exception):
-    """An argument a check refuses; :func:`guarded` turns it into the TypeError that names it."""
+class _Refused(TypeError):
+    """An argument a check refuses; :func:`guarded` turns it into the TypeError that names it
+    (a TypeError itself, so that an argument refused once and passed on the second look, an
+    object whose ``__float__`` changes between calls, still surfaces as one)."""
 
 
 def _array_check(code):

@@ -138,7 +138,7 @@ what is "across" it, is not yet settled)."""
 def bound_turn(state, max_curvature, min_speed=TURN_MIN_SPEED):
     """KF states (W, 6) whose acceleration across the velocity is at most ``max_curvature``·v².
 
-    A car's path curves no tighter than its turning circle, so the lateral acceleration of a
+    A car's path curves no tighter than its turning radius allows, so the lateral acceleration of a
     moving car is v²κ with |κ| ≤ κ_max. The KF's acceleration comes from second differences of
     six positions; on a vehicle pulling away from a standstill it can point far across the
     motion (on the test recording vehicle_tracks_032, track 102 at 2.4 m/s: 5.1 m/s² across, a
@@ -153,6 +153,8 @@ def bound_turn(state, max_curvature, min_speed=TURN_MIN_SPEED):
     >>> bound_turn(x, 0.2)[0, [2, 5]].tolist()  # 0.2 · 2² = 0.8 m/s² across
     [0.0, 0.8]
     """
+    if not (np.isfinite(max_curvature) and 0.0 < max_curvature <= 10.0):
+        raise ValueError(f"max_curvature must be a curvature in (0, 10] 1/m, got {max_curvature!r}")
     x = np.asarray(state, dtype=np.float64)
     v, acc = x[:, [1, 4]], x[:, [2, 5]]
     speed = np.hypot(v[:, 0], v[:, 1])

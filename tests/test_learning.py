@@ -364,3 +364,68 @@ def test_the_shipped_defaults_bound_their_prior_turn_and_the_references_do_not()
         assert json.loads((models_dir() / name / "config.json").read_text())["prior_max_curvature"] == MAX_CURVATURE
     for name in ("cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
         assert "prior_max_curvature" not in json.loads((models_dir() / name / "config.json").read_text())
+
+
+def test_a_bounded_model_keeps_the_plain_kf_ca_baseline_and_its_null_uses_its_prior(tiny, tmp_path, embedded, ft_routes):
+    """The turn bound is the model's prior only: the evaluation's KF-CA baseline stays the plain
+    extrapolation, and the filter's null density is centred on the model's own (bounded) prior."""
+    from particlepred.evaluation.evaluate import cvae_rows
+    from particlepred.kinematics import MAX_CURVATURE
+    from particlepred.learning.features import kf_prior
+    from particlepred.planning.irl import CostModel
+    from particlepred.smc.model import PairModel
+
+    pred, _ = tiny
+    _, va = embedded
+    pred.save(tmp_path / "m")
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
+    cfg["prior_max_curvature"] = MAX_CURVATURE
+    (tmp_path / "m" / "config.json").write_text(json.dumps(cfg))
+    hand_made(tmp_path / "m")
+    bounded = CVAEPredictor.load(tmp_path / "m")
+    rows = cvae_rows(bounded, va, ft_routes, n_samples=4)
+    for j in range(2):
+        np.testing.assert_array_equal(rows["kf"][:, j], kf_prior(va, j, bounded.n_future, bounded.kf)[0])
+    assert np.any(bounded.prior(va, 1) != rows["kf"][:, 1])  # the two differ on this recording
+    cost = CostModel.load(models_dir() / "irl-ft" / "cost.json")
+    model = PairModel(bounded, cost, ft_routes, n_particles=50, rational="null",
+                      null_sigma_m=np.full(bounded.n_future, 0.1))
+    one = va.take(np.array([0]))
+    a, H = one.arrays, one.n_hist
+    # the pred's last two positions swerve 0.15 and 0.6 m sideways: its filtered state turns
+    # tighter than a car, so the bound binds
+    side = np.array([-np.sin(a["pred_psi"][0, H - 1]), np.cos(a["pred_psi"][0, H - 1])])
+    a["pred_xy"][0, H - 2] += 0.15 * side
+    a["pred_xy"][0, H - 1] += 0.6 * side
+    plain = kf_prior(one, 0, bounded.n_future, bounded.kf)[0][0]
+    assert np.any(bounded.prior(one, 0)[0] != plain)
+    plan = a["ego_xy"][0, H:H + bounded.n_future]
+    rat = model.rational(one, plan, int(a["pred_route"][0]), np.ones(len(ft_routes)) / len(ft_routes))
+    np.testing.assert_array_equal(rat.density.mean, bounded.prior(one, 0)[0])
+
+
+def test_the_noise_aware_prior_bounds_each_level_s_filter():
+    from particlepred.kinematics import MAX_CURVATURE, KFConfig, bound_turn, kf_ca, kf_state
+    from particlepred.learning.features import NoisePrior, kf_prior
+    from particlepred.scenes.dataset import SceneSet
+    from particlepred.resources import embedded_scenes
+
+    from particlepred.learning.augment import tracked_histories
+
+    _, clean = embedded_scenes()
+    sc = SceneSet.concat([clean, tracked_histories(clean, 0.05, np.random.default_rng(0), exact=True)])
+    levels = (0.0, 0.05)
+    noise = NoisePrior(levels, ((KFConfig(q=30.0, r=0.005), KFConfig(q=0.3, r=0.2)),
+                                (KFConfig(q=100.0, r=0.005), KFConfig(q=0.3, r=0.2))))
+    a, H, F = sc.arrays, sc.n_hist, 5
+    for j, role in enumerate(("pred", "ego")):
+        plain, lv = kf_prior(sc, j, F, None, noise)
+        got, _ = kf_prior(sc, j, F, None, noise, MAX_CURVATURE)
+        assert len(np.unique(lv)) == 2  # both levels' filters are exercised
+        for level in np.unique(lv):
+            m = lv == level
+            cfg = noise.kf[j][level]
+            np.testing.assert_array_equal(got[m], kf_ca(a[f"{role}_xy"][m, :H], a[f"{role}_v"][m, 0], F, cfg, MAX_CURVATURE))
+            x = kf_state(a[f"{role}_xy"][m, :H], a[f"{role}_v"][m, 0], cfg)
+            same = np.all(bound_turn(x, MAX_CURVATURE) == x, axis=1)
+            np.testing.assert_array_equal(got[m][same], plain[m][same])

@@ -43,7 +43,7 @@ def targets(scenes, j, n_future, predictor):
     """The deviation of role ``j``'s recorded future from its prior at the horizon, (W, 2) in its
     heading frame at t0 (NaN where the scenes hold no future that long)."""
     a, H, role = scenes.arrays, scenes.n_hist, ROLES[j]
-    prior = kf_prior(scenes, j, n_future, predictor.kf, predictor.noise_prior)[0]
+    prior = kf_prior(scenes, j, n_future, predictor.kf, predictor.noise_prior, predictor.prior_max_curvature)[0]
     if a[f"{role}_xy"].shape[1] < H + n_future:
         return np.full((scenes.n_windows, 2), np.nan)
     dev = a[f"{role}_xy"][:, H + n_future - 1] - prior[:, -1]

@@ -54,13 +54,14 @@ def _turn_bound_lines(predictor):
     k = predictor.prior_max_curvature
     if k is None:
         return []
-    trained = predictor.meta.get("train_config", {}).get("prior_max_curvature") == k
+    k_train = predictor.meta.get("train_config", {}).get("prior_max_curvature")
+    how = ("in training and at inference" if k_train == k else
+           "at inference: the weights were trained on the plain KF-CA prior, and `prior_max_curvature` was added to "
+           "`config.json` afterwards" if k_train is None else
+           f"at inference; the weights were trained with κ = {k_train:g} 1/m")
     return [f"- the prior's turn is bounded: each filtered state's acceleration across its velocity is clipped to "
-            f"±κ v² with κ = {k:g} 1/m (a {1 / k:g} m turning circle) at {TURN_MIN_SPEED:g} m/s and faster (`bound_turn` in "
-            "`particlepred/kinematics.py`), "
-            + ("in training and at inference" if trained else
-               "at inference: the weights were trained on the plain KF-CA prior, and `prior_max_curvature` was "
-               "added to `config.json` afterwards")]
+            f"±κ v² with κ = {k:g} 1/m (a {1 / k:g} m turning radius) at {TURN_MIN_SPEED:g} m/s and faster "
+            f"(`bound_turn` in `particlepred/kinematics.py`), {how}"]
 
 
 def write_card(folder, predictor, result=None, eval_command=None, name=None):
