@@ -325,6 +325,19 @@ def test_the_torch_free_weights_check_refuses_what_the_loader_refuses(tiny, tmp_
                 check()
 
 
+def _with_turn_bound(pred, folder):
+    """``pred`` saved to ``folder`` with the prior's turn bound added to its config (as the
+    shipped defaults got it), loaded back."""
+    from particlepred.kinematics import MAX_CURVATURE
+
+    pred.save(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["prior_max_curvature"] = MAX_CURVATURE
+    (folder / "config.json").write_text(json.dumps(cfg))
+    hand_made(folder)
+    return CVAEPredictor.load(folder)
+
+
 def test_the_prior_turn_bound_round_trips_and_bounds_only_the_prior(tiny, tmp_path, embedded, ft_routes):
     from particlepred.kinematics import MAX_CURVATURE, bound_turn, kf_state
     from particlepred.learning.features import kf_prior
@@ -334,12 +347,7 @@ def test_the_prior_turn_bound_round_trips_and_bounds_only_the_prior(tiny, tmp_pa
     assert pred.prior_max_curvature is None  # trained without one: its prior is the plain KF-CA
     np.testing.assert_array_equal(pred.prior(va, 1), kf_prior(va, 1, pred.n_future, pred.kf)[0])
     free = pred.batch(va, ft_routes, "truth", targets=False).prior_sd
-    pred.save(tmp_path / "m")
-    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
-    cfg["prior_max_curvature"] = MAX_CURVATURE
-    (tmp_path / "m" / "config.json").write_text(json.dumps(cfg))
-    hand_made(tmp_path / "m")
-    back = CVAEPredictor.load(tmp_path / "m")
+    back = _with_turn_bound(pred, tmp_path / "m")
     assert back.prior_max_curvature == MAX_CURVATURE
     batch = back.batch(va, ft_routes, "truth", targets=False)
     a, H = va.arrays, va.n_hist
@@ -370,19 +378,13 @@ def test_a_bounded_model_keeps_the_plain_kf_ca_baseline_and_its_null_uses_its_pr
     """The turn bound is the model's prior only: the evaluation's KF-CA baseline stays the plain
     extrapolation, and the filter's null density is centred on the model's own (bounded) prior."""
     from particlepred.evaluation.evaluate import cvae_rows
-    from particlepred.kinematics import MAX_CURVATURE
     from particlepred.learning.features import kf_prior
     from particlepred.planning.irl import CostModel
     from particlepred.smc.model import PairModel
 
     pred, _ = tiny
     _, va = embedded
-    pred.save(tmp_path / "m")
-    cfg = json.loads((tmp_path / "m" / "config.json").read_text())
-    cfg["prior_max_curvature"] = MAX_CURVATURE
-    (tmp_path / "m" / "config.json").write_text(json.dumps(cfg))
-    hand_made(tmp_path / "m")
-    bounded = CVAEPredictor.load(tmp_path / "m")
+    bounded = _with_turn_bound(pred, tmp_path / "m")
     rows = cvae_rows(bounded, va, ft_routes, n_samples=4)
     for j in range(2):
         np.testing.assert_array_equal(rows["kf"][:, j], kf_prior(va, j, bounded.n_future, bounded.kf)[0])
