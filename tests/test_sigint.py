@@ -30,11 +30,16 @@ def _commands(tmp):
     return {
         "scenes": (["scenes", "--data-dir", str(big or emb), "--files", "000-031" if big else "033,034",
                     "--out", str(tmp / "s.npz")], [tmp / "s.npz"], 4.0 if big else 1.8),
-        "train": (["train", "--data-dir", emb, "--files", "033,034", "--val-files", "034", "--epochs", "100000",
-                   "--quiet", "--out", str(tmp / "model")], [tmp / "model"], 5.0),
+        # on the embedded pair early stopping can end a run within 5 s on a fast moment of the
+        # machine: the shared recordings, where there, give it eight to extract and fit
+        "train": (["train", "--data-dir", str(big or emb), "--files", "000-007" if big else "033,034",
+                   "--val-files", "007" if big else "034", "--epochs", "100000", "--quiet", "--out", str(tmp / "model")],
+                  [tmp / "model"], 5.0 if big else 2.0),
         "evaluate": (["evaluate", "--data-dir", emb, "--files", "033,034", "--irl", str(Path(__file__).resolve().parents[1] / "models" / "irl-ft" / "cost.json"), "--filter", "--json", str(tmp / "e.json")],
                      [tmp / "e.json"], 5.0),
-        "demo": (["demo", "--out-dir", str(tmp / "demo"), "--json", str(tmp / "d.json")], [tmp / "demo", tmp / "d.json"], 3.5),
+        # the handler is in place from the CLI's first lines; the demo's whole run takes about 4.4 s
+        # on a fast moment of this machine, so 3.5 s could land after it, in the interpreter's exit
+        "demo": (["demo", "--out-dir", str(tmp / "demo"), "--json", str(tmp / "d.json")], [tmp / "demo", tmp / "d.json"], 2.0),
     }
 
 
