@@ -79,7 +79,7 @@ def test_targets_are_the_deviation_from_the_models_prior_in_the_heading_frame(tw
     H, F = sc.n_hist, model.n_future
     for j, role in enumerate(ROLES):
         y = targets(sc, j, F, model)
-        prior = kf_prior(sc, j, F, model.kf, model.noise_prior)[0][:, -1]
+        prior = kf_prior(sc, j, F, model.kf, model.noise_prior, model.prior_max_curvature)[0][:, -1]
         dev = sc.arrays[f"{role}_xy"][:, H + F - 1] - prior
         psi = sc.arrays[f"{role}_psi"][:, H - 1]
         np.testing.assert_allclose(np.hypot(*y.T), np.hypot(*dev.T), atol=1e-12)  # a rotation
