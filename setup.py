@@ -2,9 +2,9 @@
 
 ``particlepred._aot_kernels`` is the kernels of ``particlepred/geometry/_kernels.py`` and
 ``particlepred/planning/_kernels.py`` compiled by ``numba.pycc`` (see ``particlepred/_aot.py``),
-so that a fresh install's first prediction compiles nothing (about 5 s less cold start). It is
-compiled for the installing machine's CPU, as numba's JIT would be (``PARTICLEPRED_AOT_CPU=generic``
-builds a portable one, for a wheel that other machines install). The
+so that a fresh install's first prediction compiles nothing (about 5 s less cold start). The
+module targets the architecture's baseline CPU, so it runs on any machine of that architecture
+(:func:`particlepred._aot.build_cpu`). The
 compilation runs in a child process; where it fails (no C compiler, an unusual platform) the
 install goes on without the module, says why (pip shows it with ``pip install -v``), and the
 kernels compile just in time on first use, as they did before. Everything else is declared in
@@ -40,13 +40,7 @@ from particlepred import _aot
 cc = CC("_aot_kernels")
 cc.output_dir = sys.argv[2]
 cc.verbose = False
-# this machine's CPU, its name and its feature flags, as numba's JIT targets (a generic CPU's
-# code runs branchy loops such as the path bisections 2-4x slower); the module records the
-# CPU's signature, and particlepred._aot uses it only on a CPU of the same one
-name, features, signature = _aot.build_target()
-from numba.core import codegen
-codegen.AOTCPUCodegen._customize_tm_features = lambda self: features
-cc.target_cpu = name
+cc.target_cpu = _aot.build_cpu()
 for modname, names in _aot.EXPORTS.items():
     mod = importlib.import_module(modname)
     for name in names:
@@ -55,8 +49,6 @@ for modname, names in _aot.EXPORTS.items():
 scope = {}
 exec("def _source_digest():\n    return %d\n" % _aot.source_digest(), scope)
 cc.export("_source_digest", types.int64())(scope["_source_digest"])
-exec("def _target_digest():\n    return %d\n" % _aot.target_digest(signature), scope)
-cc.export("_target_digest", types.int64())(scope["_target_digest"])
 cc.compile()
 """
 

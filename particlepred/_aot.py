@@ -6,22 +6,14 @@ just in time they cost a fresh install about 5 s of its first step (numba compil
 once per process until its cache is written), most of a cold start. ``pip install`` therefore
 also compiles them with ``numba.pycc`` into one extension module, ``particlepred._aot_kernels``
 (``setup.py``, which exports :data:`EXPORTS` and ``_source_digest``); where that module is
-importable, holds every export, was built from the current source (the kernel files and this
-one) and for this CPU, the kernel modules use it, and neither numba nor LLVM is imported.
-
-It is compiled for the installing machine's CPU, its name and feature flags, as numba's JIT
-compiles: for LLVM's generic x86-64 the path bisections and Frenet conversions ran 1.1-2.7x
-slower than just in time, which cost a filter step about 1 ms. A module compiled elsewhere
-(a wheel built on another machine) is therefore used only on a CPU of the same signature
-(:func:`cpu_signature`: the model and feature flags ``/proc/cpuinfo`` lists);
-``PARTICLEPRED_AOT_CPU=generic`` at install builds a portable module, used anywhere, and so
-does a platform without ``/proc/cpuinfo``.
+importable, holds every export and was built from the current source (the kernel files and this
+one), the kernel modules use it, and neither numba nor LLVM is imported.
 
 Elsewhere, and always with ``PARTICLEPRED_AOT=0``, the kernels are ``numba.njit`` as before:
 a build without a C compiler, a kernel source edited after the install (the module records
 the SHA-256 of the files it was built from; ``pip install -e .`` again rebuilds it), a NumPy
-the module's ABI does not fit. The two paths compile the same LLVM IR, for a generic CPU of the
-architecture ahead of time and for this one just in time; without fast-math neither contracts
+the module's ABI does not fit. The two paths compile the same LLVM IR, for the architecture's
+baseline CPU ahead of time (:func:`build_cpu`) and for this one just in time; without fast-math neither contracts
 or reorders floating-point operations, so their results are bit-identical (``tests/test_aot.py``).
 
 An ahead-of-time function checks nothing about its arguments (a float32 array where float64
@@ -62,54 +54,19 @@ def source_digest():
     return int.from_bytes(h.digest()[:7], "big")
 
 
-GENERIC = "generic"
-"""The CPU signature of a portable build (LLVM's generic CPU of the architecture)."""
+def build_cpu():
+    """The LLVM CPU model ``setup.py`` compiles for: ``"x86-64"``, the x86-64 baseline every such
+    CPU runs, on x86-64; elsewhere pycc's default, LLVM's ``"generic"`` model of the architecture.
 
+    On x86-64 the two models allow the same instructions, but the generic one's tuning made the
+    kernels' branchy loops slower: 5,000 Cartesian conversions took 270-292 µs against 159-166 µs
+    for ``"x86-64"`` and 148-151 µs just in time, run alternately; a 1 s filter step 7.7-7.8 ms
+    against 6.9-7.0 ms, at the same CVAE pass. The baseline keeps the module portable: no
+    instruction a CPU of the architecture may lack, unlike the build machine's own model.
+    """
+    import platform
 
-def target_digest(signature):
-    """The first 7 bytes of the SHA-256 of a build's CPU signature, as an int."""
-    return int.from_bytes(hashlib.sha256(signature.encode()).digest()[:7], "big")
-
-
-def cpu_signature():
-    """This machine's CPU as ``/proc/cpuinfo`` describes its first processor (vendor, family,
-    model, model name and the feature flags), or None where there is no such file. It does not
-    depend on the LLVM of the reader: the build's (pip's isolated build environment) and the
-    run's may differ, and with them the feature names LLVM reports."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            block = fh.read().split("\n\n")[0]
-    except OSError:
-        return None
-    keep = {}
-    for line in block.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("vendor_id", "cpu family", "model", "model name", "flags"):
-            keep[key.strip()] = " ".join(value.split())
-    return "|".join(f"{k}={keep[k]}" for k in sorted(keep)) if keep.get("flags") else None
-
-
-def build_target():
-    """What ``setup.py`` compiles for: (LLVM CPU name, LLVM feature string, CPU signature). This
-    machine's CPU, as numba's JIT compiles, where its signature can be read; else, or with
-    ``PARTICLEPRED_AOT_CPU=generic`` (a wheel for other machines), the portable target."""
-    sig = cpu_signature()
-    if sig is None or os.environ.get("PARTICLEPRED_AOT_CPU", "").strip() == "generic":
-        return "", "", GENERIC
-    from llvmlite import binding as ll
-
-    return ll.get_host_cpu_name(), ll.get_host_cpu_features().flatten(), sig
-
-
-def _runs_here(mod):
-    """Whether the module was compiled for a target this CPU runs: the portable one, or a CPU
-    of this very signature (code for features this CPU lacks would stop the interpreter with an
-    illegal instruction). A module built on another machine falls back to just in time."""
-    built = int(mod._target_digest())
-    if built == target_digest(GENERIC):
-        return True
-    sig = cpu_signature()
-    return sig is not None and built == target_digest(sig)
+    return "x86-64" if platform.machine().lower() in ("x86_64", "amd64") else ""
 
 
 def module():
@@ -129,8 +86,6 @@ def _load():
     try:
         if int(mod._source_digest()) != source_digest():
             return None  # built from other kernel source: the source wins
-        if not _runs_here(mod):
-            return None  # built for another CPU
     except (AttributeError, OSError, TypeError, ValueError):
         return None
     if not all(hasattr(mod, name) for names in EXPORTS.values() for name in names):

@@ -145,34 +145,6 @@ def test_just_in_time_where_switched_off_or_built_from_other_source(monkeypatch)
     assert (_aot._load() is not None) == BUILT
 
 
-def test_a_module_built_for_another_cpu_is_not_used_and_a_portable_one_is(monkeypatch):
-    _need_built()
-    # built here: this CPU's signature; another machine's (a wheel copied over) is refused
-    assert int(_aot.module()._target_digest()) in (_aot.target_digest(_aot.cpu_signature() or ""),
-                                                   _aot.target_digest(_aot.GENERIC))
-    monkeypatch.setattr(_aot, "cpu_signature", lambda: "vendor_id=Other|flags=sse2")
-    built_here = int(_aot.module()._target_digest()) != _aot.target_digest(_aot.GENERIC)
-    assert (_aot._load() is None) == built_here
-    monkeypatch.setattr(_aot, "cpu_signature", lambda: None)  # no /proc/cpuinfo: only a portable module
-    assert (_aot._load() is None) == built_here
-
-    class Portable:
-        @staticmethod
-        def _target_digest():
-            return _aot.target_digest(_aot.GENERIC)
-    assert _aot._runs_here(Portable())  # a portable module runs anywhere
-    monkeypatch.setenv("PARTICLEPRED_AOT_CPU", "generic")
-    assert _aot.build_target() == ("", "", _aot.GENERIC)
-
-
-def test_the_cpu_signature_reads_the_model_and_the_flags():
-    sig = _aot.cpu_signature()
-    if sig is None:
-        pytest.skip("no /proc/cpuinfo here")
-    assert "flags=" in sig and "model name=" in sig and "\n" not in sig
-    assert sig == _aot.cpu_signature()  # the same each time: the module's record is comparable
-
-
 def test_a_module_without_every_kernel_is_not_used(monkeypatch):
     _need_built()
     extra = dict(_aot.EXPORTS)
@@ -203,3 +175,13 @@ def test_the_just_in_time_kernels_compile_once_each():
                        env=env, capture_output=True, text=True, cwd=str(ROOT))
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     assert " passed" in r.stdout and "skipped" not in r.stdout.splitlines()[-1], r.stdout[-500:]
+
+
+def test_the_build_targets_the_architecture_baseline():
+    """A named baseline model, not pycc's "generic" one (slower loops on x86-64) nor the build
+    machine's own (instructions another CPU of the architecture may lack)."""
+    import platform
+
+    cpu = _aot.build_cpu()
+    assert cpu == ("x86-64" if platform.machine().lower() in ("x86_64", "amd64") else "")
+    assert "cc.target_cpu = _aot.build_cpu()" in (ROOT / "setup.py").read_text()
