@@ -23,13 +23,15 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "interaction"
 
 
 def _commands(tmp):
-    # scenes on the embedded pair of recordings takes ~3 s here, most of it imports: the shared
-    # recordings, where CI has them, give it 30 of them to chew on
+    # the handler is in place within about 0.25 s of the start (the CLI's first lines), so an
+    # interrupt after that lands in the work as long as the work lasts: scenes on the embedded
+    # pair of recordings took 1.5 s in all on a fast moment of this machine, hence 0.7 s there;
+    # the shared recordings, where CI has them, give it 30 of them to chew on
     big = SHARED if (SHARED / "recorded_trackfiles" / "DR_USA_Roundabout_FT").is_dir() else None
     emb = str(data_dir())
     return {
         "scenes": (["scenes", "--data-dir", str(big or emb), "--files", "000-031" if big else "033,034",
-                    "--out", str(tmp / "s.npz")], [tmp / "s.npz"], 4.0 if big else 1.8),
+                    "--out", str(tmp / "s.npz")], [tmp / "s.npz"], 4.0 if big else 0.7),
         # on the embedded pair early stopping can end a run within 5 s on a fast moment of the
         # machine: the shared recordings, where there, give it eight to extract and fit
         "train": (["train", "--data-dir", str(big or emb), "--files", "000-007" if big else "033,034",
