@@ -13,8 +13,9 @@ Elsewhere, and always with ``PARTICLEPRED_AOT=0``, the kernels are ``numba.njit`
 a build without a C compiler, a kernel source edited after the install (the module records
 the SHA-256 of the files it was built from; ``pip install -e .`` again rebuilds it), a NumPy
 the module's ABI does not fit. The two paths compile the same LLVM IR, for the architecture's
-baseline CPU ahead of time (:func:`build_cpu`) and for this one just in time; without fast-math neither contracts
-or reorders floating-point operations, so their results are bit-identical (``tests/test_aot.py``).
+baseline CPU ahead of time (:func:`build_cpu`) and for this one just in time; without
+fast-math neither contracts or reorders floating-point operations, so their results are
+bit-identical (``tests/test_aot.py``).
 
 An ahead-of-time function checks nothing about its arguments (a float32 array where float64
 is declared reads garbage or crashes the interpreter), so each exported kernel is wrapped in a

@@ -431,3 +431,10 @@ def test_the_noise_aware_prior_bounds_each_level_s_filter():
             x = kf_state(a[f"{role}_xy"][m, :H], a[f"{role}_v"][m, 0], cfg)
             same = np.all(bound_turn(x, MAX_CURVATURE) == x, axis=1)
             np.testing.assert_array_equal(got[m][same], plain[m][same])
+
+
+@pytest.mark.parametrize("k", [0.0, -1.0, float("nan"), 11.0])
+def test_training_refuses_a_turn_bound_out_of_range_before_it_trains(embedded, ft_routes, k):
+    tr, va = embedded
+    with pytest.raises(ValueError, match="max_curvature must be a curvature in"):
+        train_cvae(tr, va, ft_routes, TrainConfig(epochs=1, prior_max_curvature=k), progress=False)

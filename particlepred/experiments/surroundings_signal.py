@@ -31,7 +31,7 @@ import numpy as np
 
 from particlepred.errors import DataError
 from particlepred.experiments.ego_signal import MIN_WINDOWS_PER_COEFFICIENT, gain_interval, heldout_r2, shuffled_r2, table
-from particlepred.learning.features import ROLES, kf_prior
+from particlepred.learning.features import ROLES
 from particlepred.learning.features import _rot as _to_frame  # vectors into a heading's frame
 OWN = ("speed", "accel_along", "accel_across", "yaw_rate", "yaw_rate_hist", "centripetal", "other_along",
        "other_across", "other_dist", "other_speed")
@@ -43,7 +43,7 @@ def targets(scenes, j, n_future, predictor):
     """The deviation of role ``j``'s recorded future from its prior at the horizon, (W, 2) in its
     heading frame at t0 (NaN where the scenes hold no future that long)."""
     a, H, role = scenes.arrays, scenes.n_hist, ROLES[j]
-    prior = kf_prior(scenes, j, n_future, predictor.kf, predictor.noise_prior, predictor.prior_max_curvature)[0]
+    prior = predictor.prior(scenes, j, n_future)
     if a[f"{role}_xy"].shape[1] < H + n_future:
         return np.full((scenes.n_windows, 2), np.nan)
     dev = a[f"{role}_xy"][:, H + n_future - 1] - prior[:, -1]

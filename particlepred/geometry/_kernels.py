@@ -369,7 +369,7 @@ def windowed_dtw_all(P, S, TH, off, q, cand, margin):
     top = sq.max(1)
     got = np.empty(routes.size)
     n_scratch = max(int((hi - lo).max()), 2)  # fit any one path's vertices
-    _windowed_dtw_into(P, S, lo, hi, np.ascontiguousarray(q, dtype=np.float64), sq.min(1) - margin, top + margin,
-                       top, got, np.empty(n_scratch), np.empty(n_scratch), np.empty((2, 2)))
+    _windowed_dtw_into(P, S, lo, hi, q, sq.min(1) - margin, top + margin, top, got, np.empty(n_scratch),
+                       np.empty(n_scratch), np.empty((2, 2)))
     out[routes] = got
     return out

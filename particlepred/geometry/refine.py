@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from particlepred.geometry.refpath import KAPPA_MAX, ReferencePath
+from particlepred.geometry.refpath import KAPPA_MAX, ReferencePath, _gaussian_filter1d  # scipy.ndimage on first use
 from particlepred.geometry.routeset import END_MARGIN_M, CONSISTENT_D_M, RouteSet  # noqa: F401 (doctests)
 
 SCHEDULE = (7.5, 4.5, CONSISTENT_D_M, CONSISTENT_D_M)
@@ -92,10 +92,8 @@ def offset_profile(s, d, length, weights=None, n0=2.0, bin_m=1.0, sigma_m=3.0):
     total = np.bincount(idx, weights=w * d, minlength=len(grid)).astype(float)
     count = np.bincount(idx, weights=w, minlength=len(grid)).astype(float)
     k = sigma_m / bin_m
-    from scipy.ndimage import gaussian_filter1d  # here: ~0.4 s to import, and only refining uses it
-
-    total = gaussian_filter1d(total, k, mode="constant")
-    count = gaussian_filter1d(count, k, mode="constant")
+    total = _gaussian_filter1d(total, k, mode="constant")
+    count = _gaussian_filter1d(count, k, mode="constant")
     off = total / (count + n0)
     grid = np.concatenate([[0.0], grid, [length]])
     off = np.concatenate([[off[0]], off, [off[-1]]])

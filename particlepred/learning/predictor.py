@@ -80,12 +80,12 @@ class CVAEPredictor:
         prior is the plain KF-CA extrapolation)."""
         return self.meta.get("prior_max_curvature")
 
-    def prior(self, scenes, j):
+    def prior(self, scenes, j, n_future=None):
         """This model's prior of role ``j`` (0 pred, 1 ego) for every window of ``scenes``,
-        in x, y (W, F, 2): its KF (of each window's uncertainty level, with a noise prior),
-        its turn bounded. The KF-CA baseline is :func:`~particlepred.learning.features.kf_prior`
-        without the bound."""
-        return kf_prior(scenes, j, self.n_future, self.kf, self.noise_prior, self.prior_max_curvature)[0]
+        in x, y (W, F, 2), F = ``n_future`` (default: the model's horizon): its KF (of each
+        window's uncertainty level, with a noise prior), its turn bounded. The KF-CA baseline is
+        :func:`~particlepred.learning.features.kf_prior` without the bound."""
+        return kf_prior(scenes, j, n_future or self.n_future, self.kf, self.noise_prior, self.prior_max_curvature)[0]
 
     def y_scale(self, batch):
         """The residual scale of each window (W, 2, F, 2)."""

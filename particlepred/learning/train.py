@@ -99,9 +99,7 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     # The frames of inference (routes from the 1 s history), not the driven routes: the
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
-    k_max = config.prior_max_curvature
-    if k_max is not None and not (np.isfinite(k_max) and 0.0 < k_max <= 10.0):
-        raise ValueError(f"prior_max_curvature must be a curvature in (0, 10] 1/m or None, got {k_max!r}")
+    k_max = config.prior_max_curvature  # a value out of range is refused by kinematics.bound_turn, here
     tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max)
     va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max)
     x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6

@@ -226,7 +226,7 @@ class PairModel:
             (p,), _ = self.cost_model.problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route],
                                                demos=False)
             # the CVAE's own pred prior (with a noise prior, the KF of this history's level)
-            mean = self.predictor.prior(one.take(np.array([0])), 0)[0]
+            mean = self.predictor.prior(one, 0)[0]
             s, d = self.routeset.paths[route].to_frenet(mean[None])
             return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
                             self.mpc.state_costs(s, d, p, terms="safety"), {})
