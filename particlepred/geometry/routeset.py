@@ -126,12 +126,16 @@ class RouteSet:
         return s.reshape((len(self.paths),) + xy.shape[:-1]), d.reshape((len(self.paths),) + xy.shape[:-1])
 
     @cached_property
+    def _lengths(self):
+        return np.array([p.length for p in self.paths])  # (R,), read by consistent() twice a filter step
+
+    @cached_property
     def _point_cache(self):
         return {}  # a point's bytes -> its (s, d) on every route (R, 2), filled by project_points
 
     def __getstate__(self):
         # the caches are rebuilt on demand; a pickled set (a checkpoint, a worker's copy) need not carry them
-        return {k: v for k, v in self.__dict__.items() if k not in ("_point_cache", "_frames", "packed")}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_point_cache", "_frames", "packed", "_lengths")}
 
     def project_points(self, xy):
         """:meth:`project` of points (..., 2), each point's projections kept (up to
@@ -174,7 +178,7 @@ class RouteSet:
         xy = np.asarray(tracks_xy, dtype=np.float64)
         s, d = self.project_points(xy)
         valid = np.isfinite(d)
-        L = np.array([p.length for p in self.paths])[:, None, None]
+        L = self._lengths[:, None, None]
         ok = (np.abs(d) <= max_d) & (s >= -margin) & (s <= L + margin)
         return (ok | ~valid).all(axis=-1).T & valid.any(axis=-1).T
 

@@ -24,7 +24,8 @@ nominal (stopped where it would reverse), flagged. It never raises mid-stream. I
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -43,12 +44,18 @@ class MPCResult:
     s: np.ndarray
     d: np.ndarray
     v: np.ndarray
-    xy: np.ndarray  # (F, 2)
     cost: float
     fallback: bool
     status: str
     iterations: int
     seconds: float
+    problem: object = field(default=None, repr=False)
+
+    @cached_property
+    def xy(self):
+        """The optimum in x, y (F, 2), on the problem's path (:func:`path_xy`). Computed on first
+        use: the filter reads only (s, d), and three conversions a step cost about 0.1 ms."""
+        return path_xy(self.problem, self.s, self.d)
 
 
 def bounds(p):
@@ -222,9 +229,8 @@ class MPC:
     def _result(self, x, p, fallback, status, it, t0, cost=None):
         u = from_block(x)
         v, s, d = rollout(u, p)
-        xy = path_xy(p, s, d)
         c = self.cost(u, p) if cost is None else cost
-        return MPCResult(u, s, d, v, xy, c, fallback, status, it, time.perf_counter() - t0)
+        return MPCResult(u, s, d, v, c, fallback, status, it, time.perf_counter() - t0, p)
 
     def _subsolve(self, x_k, g_int, p, delta, h_int=None):
         lo, hi, vlo = bounds(p)
