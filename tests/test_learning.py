@@ -236,6 +236,7 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     ("cvae", "bogus", 1, "unknown field 'bogus'"), ("kf", "dt", float("nan"), "dt must be"),
     ("kf", "q", "30", "q must be"), ("kf", "r", -0.1, "r must be"), ("kf", None, None, "two filters"),
     *[("top", "prior_max_curvature", v, "prior_max_curvature must be") for v in (-0.1, 0.0, "0.2", 11.0, float("nan"))],
+    *[("top", "hist_velocity", v, "hist_velocity must be true or false") for v in (1, "yes", None)],
 ])
 def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_path, where, key, value, match):
     pred, _ = tiny
@@ -438,3 +439,39 @@ def test_training_refuses_a_turn_bound_out_of_range_before_it_trains(embedded, f
     tr, va = embedded
     with pytest.raises(ValueError, match="max_curvature must be a curvature in"):
         train_cvae(tr, va, ft_routes, TrainConfig(epochs=1, prior_max_curvature=k), progress=False)
+
+
+def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, ft_routes, tmp_path):
+    """``hist_velocity`` adds each vehicle's reported velocity at every history point, in its
+    local frame, as 2 × H × 2 inputs after the others' of its role; a model trained with them
+    records it and samples the same after a round trip; a model without it keeps its inputs."""
+    from particlepred.learning.features import _rot, build_batch
+    from particlepred.learning.predictor import CVAEPredictor
+
+    tr, va = embedded
+    H = tr.n_hist
+    plain = build_batch(va, ft_routes, routes="posterior", targets=False)
+    more = build_batch(va, ft_routes, routes="posterior", targets=False, hist_velocity=True)
+    per_role = (plain.x.shape[1] - 4) // 2  # the pair's relative position and velocity close the row
+    assert more.x.shape[1] == plain.x.shape[1] + 2 * H * 2
+    a = va.arrays
+    for j, role in enumerate(("pred", "ego")):
+        start = j * (per_role + 2 * H)
+        np.testing.assert_array_equal(more.x[:, start : start + per_role], plain.x[:, j * per_role : (j + 1) * per_role])
+        want = _rot(a[f"{role}_v"][:, :H], a[f"{role}_psi"][:, H - 1][:, None]).reshape(len(more.x), -1)
+        np.testing.assert_array_equal(more.x[:, start + per_role : start + per_role + 2 * H], want)
+    np.testing.assert_array_equal(more.x[:, -4:], plain.x[:, -4:])
+    pred, _ = train_cvae(tr, va, ft_routes, TrainConfig(epochs=2, hidden=32, z_dim=4, seed=1, hist_velocity=True),
+                         progress=False)
+    assert pred.hist_velocity and pred.model.config.n_x == more.x.shape[1]
+    pred.save(tmp_path / "m")
+    hand_made(tmp_path / "m")
+    back = CVAEPredictor.load(tmp_path / "m")
+    assert back.hist_velocity
+    b1, b2 = pred.batch(va, ft_routes, targets=False), back.batch(va, ft_routes, targets=False)
+    np.testing.assert_array_equal(b1.x, b2.x)
+    np.testing.assert_array_equal(pred.sample(b1, ft_routes, 3, torch.Generator().manual_seed(4))["xy"],
+                                  back.sample(b2, ft_routes, 3, torch.Generator().manual_seed(4))["xy"])
+    assert CVAEPredictor.load(SHIPPED_1S).hist_velocity  # the 1 s default takes them; the others do not
+    for name in ("cvae-ft-3s", "cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
+        assert not CVAEPredictor.load(models_dir() / name).hist_velocity

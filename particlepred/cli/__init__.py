@@ -65,6 +65,8 @@ def build_parser():
     p.add_argument("--prior-max-curvature", type=_float_in(1e-3, 10.0),
                    help="bound the prior's filtered turn to this path curvature (1/m; a car's is at most about 0.2), "
                         "in training and in the saved model (default: the plain KF-CA prior)")
+    p.add_argument("--hist-velocity", action="store_true",
+                   help="also give the model each vehicle's reported velocity at every history point")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

@@ -52,7 +52,8 @@ def cmd_train(args):
         tr = SceneSet.concat([part for _ in range(args.copies) for part in (tr, tracked_histories(tr, args.tracker_noise, rng))])
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
-                      noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature)
+                      noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature,
+                      hist_velocity=args.hist_velocity)
     pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
     pred.meta.update(
         scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or

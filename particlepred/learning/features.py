@@ -166,7 +166,7 @@ def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None):
 
 
 def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True,
-                surroundings=True, noise=None, max_curvature=None):
+                surroundings=True, noise=None, max_curvature=None, hist_velocity=False):
     """Features, prior and (if the future is in ``scenes``) targets for every window.
 
     Parameters
@@ -187,6 +187,11 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         A prior per uncertainty level (in place of ``kf``) and the uncertainty as an input.
     max_curvature : float, optional
         The prior's bound on each state's turn (:func:`kf_prior`).
+    hist_velocity : bool
+        Also give each vehicle's reported velocity at every history point, in its local frame
+        (H × 2 inputs per vehicle). Behind a tracker that is a second, partly independent reading
+        of the motion: the KF prior filters the positions only, and a tracker's positions and
+        velocities carry different errors.
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -222,6 +227,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         speed = np.hypot(*a[f"{role}_v"][:, H - 1].T)
         feats += [hist_local.reshape(W, -1), prior_local.reshape(W, -1), speed[:, None], s_now[:, None],
                   d_now[:, None], curv * 10.0, a[f"{role}_dims"]]
+        if hist_velocity:
+            feats.append(_rot(a[f"{role}_v"][:, :H], psi0[:, None]).reshape(W, -1))
         if noise is not None:
             feats.append(np.log(std + 0.01)[:, None])
     # the pred relative to the ego, in the ego's frame

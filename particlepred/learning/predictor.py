@@ -71,7 +71,14 @@ class CVAEPredictor:
             raise DataError(f"the scenes step {float(dt):g} s, the model {self.kf[0].dt:g} s: resample them or use a model of their step")
         return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
                            surroundings=self.model.config.use_surr, noise=self.noise_prior,
-                           max_curvature=self.prior_max_curvature)
+                           max_curvature=self.prior_max_curvature, hist_velocity=self.hist_velocity)
+
+    @property
+    def hist_velocity(self):
+        """Whether the model takes each vehicle's reported velocity at every history point as
+        inputs (:func:`~particlepred.learning.features.build_batch`); False for a model saved
+        without the key."""
+        return bool(self.meta.get("hist_velocity", False))
 
     @property
     def prior_max_curvature(self):

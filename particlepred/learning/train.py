@@ -41,6 +41,8 @@ class TrainConfig:
     # the prior's bound on a filtered state's turn (1/m, kinematics.bound_turn); None: the plain
     # KF-CA, as the shipped models were trained
     prior_max_curvature: float | None = None
+    # each vehicle's reported velocity at every history point as inputs (features.build_batch)
+    hist_velocity: bool = False
 
 
 def _tune_kfs(scenes, n_future):
@@ -100,8 +102,9 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
     k_max = config.prior_max_curvature  # a value out of range is refused by kinematics.bound_turn, here
-    tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max)
-    va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max)
+    hv = bool(config.hist_velocity)
+    tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max, hist_velocity=hv)
+    va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max, hist_velocity=hv)
     x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6
     if noise is None:
         y_std = tr.target.std(0) + 1e-3
@@ -115,6 +118,8 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     extra = {} if noise is None else {"noise_prior": noise.as_dict()}
     if k_max is not None:
         extra["prior_max_curvature"] = float(k_max)
+    if hv:
+        extra["hist_velocity"] = True
     pred = CVAEPredictor(model, x_mean, x_std, y_std, kf, extra)
     Xt, St, Mt = pred.tensors(tr)
     Yt = torch.as_tensor(tr.target / pred.y_scale(tr), dtype=torch.float32)
