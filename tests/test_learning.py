@@ -237,6 +237,7 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     ("kf", "q", "30", "q must be"), ("kf", "r", -0.1, "r must be"), ("kf", None, None, "two filters"),
     *[("top", "prior_max_curvature", v, "prior_max_curvature must be") for v in (-0.1, 0.0, "0.2", 11.0, float("nan"))],
     *[("top", "hist_velocity", v, "hist_velocity must be true or false") for v in (1, "yes", None)],
+    ("top", "hist_velocity", True, "n_x is .* takes .* inputs"), ("cvae", "n_x", 67, "n_x is 67, but .* takes"),
 ])
 def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_path, where, key, value, match):
     pred, _ = tiny
@@ -445,7 +446,7 @@ def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, 
     """``hist_velocity`` adds each vehicle's reported velocity at every history point, in its
     local frame, as 2 × H × 2 inputs after the others' of its role; a model trained with them
     records it and samples the same after a round trip; a model without it keeps its inputs."""
-    from particlepred.learning.features import _rot, build_batch
+    from particlepred.learning.features import build_batch, velocity_history
     from particlepred.learning.predictor import CVAEPredictor
 
     tr, va = embedded
@@ -458,7 +459,7 @@ def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, 
     for j, role in enumerate(("pred", "ego")):
         start = j * (per_role + 2 * H)
         np.testing.assert_array_equal(more.x[:, start : start + per_role], plain.x[:, j * per_role : (j + 1) * per_role])
-        want = _rot(a[f"{role}_v"][:, :H], a[f"{role}_psi"][:, H - 1][:, None]).reshape(len(more.x), -1)
+        want = velocity_history(a[f"{role}_v"][:, :H], a[f"{role}_psi"][:, H - 1]).reshape(len(more.x), -1)
         np.testing.assert_array_equal(more.x[:, start + per_role : start + per_role + 2 * H], want)
     np.testing.assert_array_equal(more.x[:, -4:], plain.x[:, -4:])
     pred, _ = train_cvae(tr, va, ft_routes, TrainConfig(epochs=2, hidden=32, z_dim=4, seed=1, hist_velocity=True),
@@ -475,3 +476,22 @@ def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, 
     assert CVAEPredictor.load(SHIPPED_1S).hist_velocity  # the 1 s default takes them; the others do not
     for name in ("cvae-ft-3s", "cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
         assert not CVAEPredictor.load(models_dir() / name).hist_velocity
+
+
+def test_the_velocity_inputs_do_not_depend_on_the_reported_heading_of_a_moving_vehicle():
+    """The history's velocities are read in the frame of the last velocity: turning every
+    reported heading leaves them as they were for a vehicle at 0.5 m/s or more, and moves them
+    with the heading below that."""
+    from particlepred.learning.features import VELOCITY_FRAME_MIN_SPEED, velocity_history
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(0.0, 4.0, (200, 6, 2))
+    v[:20, -1] *= 0.01  # crawling: the heading gives the frame
+    psi = rng.uniform(-np.pi, np.pi, 200)
+    a, b = velocity_history(v, psi), velocity_history(v, psi + np.deg2rad(3.0))
+    moving = np.hypot(*v[:, -1].T) >= VELOCITY_FRAME_MIN_SPEED
+    assert moving.sum() > 150 and (~moving).sum() >= 20
+    np.testing.assert_allclose(a[moving], b[moving], atol=1e-12)
+    np.testing.assert_allclose(a[moving, -1, 1], 0.0, atol=1e-12)  # the last velocity is the x axis
+    assert np.all(np.abs(a[~moving] - b[~moving]).max(axis=(1, 2)) > 0)
+    np.testing.assert_allclose(np.hypot(*a.transpose(2, 0, 1)), np.hypot(*v.transpose(2, 0, 1)))  # a rotation

@@ -85,15 +85,14 @@ def separation(densities, n, rng, obs_cov=None, floor_m=0.0):
     return out
 
 
-def _with_history(one, hist, dt=0.2):
-    """``one`` (a 1-window SceneSet copy) with the pred's history replaced by ``hist`` (H, 2)."""
+def _with_history(one, hist, vel, dt=0.2):
+    """``one`` (a 1-window SceneSet copy) with the pred's history replaced by ``hist`` (H, 2)
+    and its velocities by ``vel`` (H, 2)."""
     a = one.arrays
     a["pred_xy"][0, : len(hist)] = hist
-    v = np.diff(hist, axis=0) / dt
-    a["pred_v"][0, 1 : len(hist)] = v
-    a["pred_v"][0, 0] = v[0]
-    if np.hypot(*v[-1]) > 0.2:
-        a["pred_psi"][0, len(hist) - 1] = np.arctan2(v[-1, 1], v[-1, 0])
+    a["pred_v"][0, : len(vel)] = vel
+    if np.hypot(*vel[-1]) > 0.2:
+        a["pred_psi"][0, len(hist) - 1] = np.arctan2(vel[-1, 1], vel[-1, 0])
     return one
 
 
@@ -105,17 +104,23 @@ def stream_pair(filt, scenes, windows, follows="recorded", switch_every=10, rng=
         raise ValueError(f"follows must be one of {FOLLOWS}, got {follows!r}")
     rng = np.random.default_rng(0) if rng is None else rng
     H = scenes.n_hist
-    hist, results, who = None, [], []
+    dt = float(getattr(filt.predictor.kf[0], "dt", 0.2))
+    hist, vel, results, who = None, None, [], []
     for k, w in enumerate(windows):
         one = scenes.take(np.array([w]))
         h = None
         if follows != "recorded":
             if k:
                 h = hypothesis_at(follows, k, switch_every)
-                hist = np.concatenate([hist[1:], draw_next(filt, h, rng)[None]], 0)
-                one = _with_history(one, hist)
+                nxt = draw_next(filt, h, rng)
+                # a drawn point's velocity is its backward difference; the recorded points that
+                # are still in the history keep their reported velocities
+                vel = np.concatenate([vel[1:], ((nxt - hist[-1]) / dt)[None]], 0)
+                hist = np.concatenate([hist[1:], nxt[None]], 0)
+                one = _with_history(one, hist, vel, dt)
             else:
                 hist = one.arrays["pred_xy"][0, :H].copy()
+                vel = one.arrays["pred_v"][0, :H].copy()
         results.append(filt.step(one, 0, ego_plan=scenes.ego_xy[w, H : H + filt.predictor.n_future]))
         who.append(h)
         if after_step is not None:

@@ -126,6 +126,14 @@ def read_config(cpath):
         n_levels = _checked_noise_prior(cfg["noise_prior"], f"{cpath}: noise_prior", step) \
             if cfg.get("noise_prior") is not None else None
         _checked_meta(cfg, cvae["n_future"], cpath, step)
+        from particlepred.learning.features import n_inputs
+
+        hv = bool(cfg.get("hist_velocity", False))
+        want = n_inputs(cvae["n_future"], n_levels is not None, hv)
+        if cvae["n_x"] != want:
+            raise DataError(f"{cpath}: cvae n_x is {cvae['n_x']}, but a model of {cvae['n_future']} steps"
+                            f"{' with a noise prior' if n_levels is not None else ''}"
+                            f"{' and hist_velocity' if hv else ''} takes {want} inputs")
         digest = checked_digest(cfg[DIGEST_KEY], DIGEST_KEY, cpath) if DIGEST_KEY in cfg else None
     except DataError:
         raise

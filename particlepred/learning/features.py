@@ -108,6 +108,52 @@ def _rot(xy, psi):
     return np.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
 
 
+N_HIST = 6  # history points of a window (1 s at 5 Hz, t0 included), as the scenes are built
+
+
+def n_inputs(n_future, noise_aware=False, hist_velocity=False, n_hist=N_HIST):
+    """How many inputs :func:`build_batch` gives a window: per vehicle its history and prior in
+    its local frame, speed, s, d, the path's curvature ahead and its dimensions (and the
+    reported position std, the history's velocities), then the pair's relative position and
+    velocity. A model config is checked against it on load.
+
+    Examples
+    --------
+    >>> n_inputs(5, noise_aware=True), n_inputs(5, noise_aware=True, hist_velocity=True)
+    (68, 92)
+    """
+    per = 2 * (n_hist - 1) + 2 * n_future + 3 + len(CURV_AHEAD_M) + 2
+    per += int(bool(noise_aware)) + (2 * n_hist if hist_velocity else 0)
+    return 2 * per + 4
+
+
+VELOCITY_FRAME_MIN_SPEED = 0.5
+"""m/s: below it :func:`velocity_history` takes the reported heading for its frame (the
+direction of a crawling vehicle's velocity is noise)."""
+
+
+def velocity_history(v, psi):
+    """Each window's reported velocities (W, H, 2) in the frame of its last one: the x axis along
+    the last velocity (along the reported heading ``psi`` (W,) below
+    :data:`VELOCITY_FRAME_MIN_SPEED`), so the inputs are the speeds and the velocity's turn over
+    the history, whatever a tracker reports as heading (a box's orientation, a filter's
+    course). In the frame of the heading, a recording's last velocity has no sideways part at
+    all (its yaw follows its velocity), and a tracker whose heading is 1° off would put that
+    input tens of training standard deviations out.
+
+    Examples
+    --------
+    >>> v = np.array([[[0.0, 4.0], [0.0, 5.0]]])  # northward, speeding up
+    >>> velocity_history(v, np.array([0.0])).round(6).tolist()  # the heading says east: ignored
+    [[[4.0, 0.0], [5.0, 0.0]]]
+    """
+    v = np.asarray(v, dtype=np.float64)
+    last = v[:, -1]
+    speed = np.hypot(last[:, 0], last[:, 1])
+    ang = np.where(speed >= VELOCITY_FRAME_MIN_SPEED, np.arctan2(last[:, 1], last[:, 0]), psi)
+    return _rot(v, ang[:, None])
+
+
 def choose_frames(scenes, routeset, routes="truth"):
     """(W, 2) routes of (pred, ego), (W, 2) cross-point arc lengths, one frame per window, and the
     (W, 2, R) route posteriors they came from (None with ``routes="truth"``)."""
@@ -188,10 +234,9 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     max_curvature : float, optional
         The prior's bound on each state's turn (:func:`kf_prior`).
     hist_velocity : bool
-        Also give each vehicle's reported velocity at every history point, in its local frame
-        (H × 2 inputs per vehicle). Behind a tracker that is a second, partly independent reading
-        of the motion: the KF prior filters the positions only, and a tracker's positions and
-        velocities carry different errors.
+        Also give each vehicle's reported velocity at every history point, in the frame of its
+        last velocity (:func:`velocity_history`; H × 2 inputs per vehicle): a second reading of
+        the motion beside the positions the KF prior filters.
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -228,7 +273,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         feats += [hist_local.reshape(W, -1), prior_local.reshape(W, -1), speed[:, None], s_now[:, None],
                   d_now[:, None], curv * 10.0, a[f"{role}_dims"]]
         if hist_velocity:
-            feats.append(_rot(a[f"{role}_v"][:, :H], psi0[:, None]).reshape(W, -1))
+            feats.append(velocity_history(a[f"{role}_v"][:, :H], psi0).reshape(W, -1))
         if noise is not None:
             feats.append(np.log(std + 0.01)[:, None])
     # the pred relative to the ego, in the ego's frame
