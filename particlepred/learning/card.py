@@ -98,8 +98,9 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
            "the std is an input, and the residuals are normalised per level (`NoisePrior` in "
            "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None else []),
         *_turn_bound_lines(predictor),
-        *(["- inputs also hold each vehicle's reported velocity at every history point, in its local frame "
-           "(`hist_velocity`, `build_batch` in `particlepred/learning/features.py`)"] if predictor.hist_velocity else []),
+        *(["- inputs also hold each vehicle's reported velocity at every history point, in the frame of its "
+           "last velocity (`hist_velocity`, `velocity_history` in `particlepred/learning/features.py`)"]
+          if predictor.hist_velocity else []),
         f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
         "",
         "Reproduce:",
