@@ -443,8 +443,8 @@ def test_training_refuses_a_turn_bound_out_of_range_before_it_trains(embedded, f
 
 
 def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, ft_routes, tmp_path):
-    """``hist_velocity`` adds each vehicle's reported velocity at every history point, in its
-    local frame, as 2 × H × 2 inputs after the others' of its role; a model trained with them
+    """``hist_velocity`` adds each vehicle's reported velocity at every history point, in the
+    frame of its last velocity, as 2 × H × 2 inputs after the others' of its role; a model trained with them
     records it and samples the same after a round trip; a model without it keeps its inputs."""
     from particlepred.learning.features import build_batch, velocity_history
     from particlepred.learning.predictor import CVAEPredictor

@@ -39,7 +39,7 @@ class TrainConfig:
     frames: str = "posterior"
     noise_aware: bool = False  # a prior per tracker uncertainty level, and the level as an input
     # the prior's bound on a filtered state's turn (1/m, kinematics.bound_turn); None: the plain
-    # KF-CA, as the shipped models were trained
+    # KF-CA (the 3 s default was trained so, and got the bound afterwards)
     prior_max_curvature: float | None = None
     # each vehicle's reported velocity at every history point as inputs (features.build_batch)
     hist_velocity: bool = False
