@@ -480,16 +480,17 @@ def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, 
 
 def test_the_velocity_inputs_do_not_depend_on_the_reported_heading_of_a_moving_vehicle():
     """The history's velocities are read in the frame of the last velocity: turning every
-    reported heading leaves them as they were for a vehicle at 0.5 m/s or more, and moves them
-    with the heading below that."""
-    from particlepred.learning.features import VELOCITY_FRAME_MIN_SPEED, velocity_history
+    reported heading leaves them as they were for a vehicle faster than 0.5 m/s, and moves them
+    with the heading at or below that."""
+    from particlepred.geometry.heading import MOVING_M_S
+    from particlepred.learning.features import velocity_history
 
     rng = np.random.default_rng(0)
     v = rng.normal(0.0, 4.0, (200, 6, 2))
     v[:20, -1] *= 0.01  # crawling: the heading gives the frame
     psi = rng.uniform(-np.pi, np.pi, 200)
     a, b = velocity_history(v, psi), velocity_history(v, psi + np.deg2rad(3.0))
-    moving = np.hypot(*v[:, -1].T) >= VELOCITY_FRAME_MIN_SPEED
+    moving = np.hypot(*v[:, -1].T) > MOVING_M_S
     assert moving.sum() > 150 and (~moving).sum() >= 20
     np.testing.assert_allclose(a[moving], b[moving], atol=1e-12)
     np.testing.assert_allclose(a[moving, -1, 1], 0.0, atol=1e-12)  # the last velocity is the x axis

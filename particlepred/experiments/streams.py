@@ -85,7 +85,7 @@ def separation(densities, n, rng, obs_cov=None, floor_m=0.0):
     return out
 
 
-def _with_history(one, hist, vel, dt=0.2):
+def _with_history(one, hist, vel):
     """``one`` (a 1-window SceneSet copy) with the pred's history replaced by ``hist`` (H, 2)
     and its velocities by ``vel`` (H, 2)."""
     a = one.arrays
@@ -104,7 +104,7 @@ def stream_pair(filt, scenes, windows, follows="recorded", switch_every=10, rng=
         raise ValueError(f"follows must be one of {FOLLOWS}, got {follows!r}")
     rng = np.random.default_rng(0) if rng is None else rng
     H = scenes.n_hist
-    dt = float(getattr(filt.predictor.kf[0], "dt", 0.2))
+    dt = filt.predictor.kf[0].dt  # the model's step: a drawn point's velocity is its difference over it
     hist, vel, results, who = None, None, [], []
     for k, w in enumerate(windows):
         one = scenes.take(np.array([w]))
@@ -117,7 +117,7 @@ def stream_pair(filt, scenes, windows, follows="recorded", switch_every=10, rng=
                 # are still in the history keep their reported velocities
                 vel = np.concatenate([vel[1:], ((nxt - hist[-1]) / dt)[None]], 0)
                 hist = np.concatenate([hist[1:], nxt[None]], 0)
-                one = _with_history(one, hist, vel, dt)
+                one = _with_history(one, hist, vel)
             else:
                 hist = one.arrays["pred_xy"][0, :H].copy()
                 vel = one.arrays["pred_v"][0, :H].copy()

@@ -18,6 +18,7 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
+from particlepred.geometry.heading import velocity_heading  # the heading a tracker reports
 from particlepred.scenes.dataset import SceneSet
 
 DT = 0.2
@@ -83,12 +84,6 @@ def _track(xy, v, sigma, rng):
     return out_xy, out_v
 
 
-def _heading(v, psi, moving=0.5):
-    """Heading a tracker reports: its velocity's direction, the recorded one below ``moving`` m/s."""
-    speed = np.hypot(v[..., 0], v[..., 1])
-    return np.where(speed > moving, np.arctan2(v[..., 1], v[..., 0]), psi)
-
-
 def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
     """A copy of ``scenes`` whose histories are noisy tracker outputs.
 
@@ -123,7 +118,7 @@ def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
         sigma = rng.choice(grid, W)
         xy, v = _track(a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H], sigma, rng)
         a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H] = xy, v
-        a[f"{role}_psi"][:, :H] = np.where(sigma[:, None] > 0, _heading(v, a[f"{role}_psi"][:, :H]), a[f"{role}_psi"][:, :H])
+        a[f"{role}_psi"][:, :H] = np.where(sigma[:, None] > 0, velocity_heading(v, a[f"{role}_psi"][:, :H]), a[f"{role}_psi"][:, :H])
         a[f"{role}_pos_std"] = tracker_pos_std(sigma)  # what the tracker would report
     S = a["surr_xy"]
     if S.size:
@@ -135,5 +130,5 @@ def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
         sxy, sv = _track(flat, v, sig, rng)
         a["surr_xy"][:, :, :H] = sxy.reshape(W, K, H, 2)
         psi = a["surr_psi"][:, :, :H].reshape(W * K, H)
-        a["surr_psi"][:, :, :H] = np.where(sig[:, None] > 0, _heading(sv, psi), psi).reshape(W, K, H)
+        a["surr_psi"][:, :, :H] = np.where(sig[:, None] > 0, velocity_heading(sv, psi), psi).reshape(W, K, H)
     return SceneSet(a, scenes.meta)

@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from particlepred.kinematics import KFConfig, kf_ca
+from particlepred.geometry.heading import velocity_heading
 from particlepred.geometry.route_posterior import route_posterior
 from particlepred.scenes.dataset import pos_std
 
@@ -127,15 +128,10 @@ def n_inputs(n_future, noise_aware=False, hist_velocity=False, n_hist=N_HIST):
     return 2 * per + 4
 
 
-VELOCITY_FRAME_MIN_SPEED = 0.5
-"""m/s: below it :func:`velocity_history` takes the reported heading for its frame (the
-direction of a crawling vehicle's velocity is noise)."""
-
-
 def velocity_history(v, psi):
     """Each window's reported velocities (W, H, 2) in the frame of its last one: the x axis along
-    the last velocity (along the reported heading ``psi`` (W,) below
-    :data:`VELOCITY_FRAME_MIN_SPEED`), so the inputs are the speeds and the velocity's turn over
+    the last velocity (:func:`~particlepred.geometry.heading.velocity_heading`: along the
+    reported heading ``psi`` (W,) where the vehicle barely moves), so the inputs are the speeds and the velocity's turn over
     the history, whatever a tracker reports as heading (a box's orientation, a filter's
     course). In the frame of the heading, a recording's last velocity has no sideways part at
     all (its yaw follows its velocity), and a tracker whose heading is 1° off would put that
@@ -148,10 +144,7 @@ def velocity_history(v, psi):
     [[[4.0, 0.0], [5.0, 0.0]]]
     """
     v = np.asarray(v, dtype=np.float64)
-    last = v[:, -1]
-    speed = np.hypot(last[:, 0], last[:, 1])
-    ang = np.where(speed >= VELOCITY_FRAME_MIN_SPEED, np.arctan2(last[:, 1], last[:, 0]), psi)
-    return _rot(v, ang[:, None])
+    return _rot(v, velocity_heading(v[:, -1], psi)[:, None])
 
 
 def choose_frames(scenes, routeset, routes="truth"):
