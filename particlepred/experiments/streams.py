@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from particlepred.geometry.heading import velocity_heading
+
 FOLLOWS = ("recorded", "rational", "learned", "switch")
 
 
@@ -91,8 +93,8 @@ def _with_history(one, hist, vel):
     a = one.arrays
     a["pred_xy"][0, : len(hist)] = hist
     a["pred_v"][0, : len(vel)] = vel
-    if np.hypot(*vel[-1]) > 0.2:
-        a["pred_psi"][0, len(hist) - 1] = np.arctan2(vel[-1, 1], vel[-1, 0])
+    t = len(hist) - 1
+    a["pred_psi"][0, t] = velocity_heading(vel[-1], a["pred_psi"][0, t], moving=0.2)
     return one
 
 
