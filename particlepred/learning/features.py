@@ -106,7 +106,10 @@ class NoisePrior:
 
 def _rot(xy, psi):
     c, s = np.cos(psi), np.sin(psi)
-    return np.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
+    x, y = c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]
+    out = np.empty(x.shape + (2,), dtype=np.result_type(x, y))  # np.stack's numbers, in fewer numpy calls
+    out[..., 0], out[..., 1] = x, y
+    return out
 
 
 N_HIST = 6  # history points of a window (1 s at 5 Hz, t0 included), as the scenes are built

@@ -28,6 +28,29 @@ def _path_args(p):
     return p.cache["path_args"] + (GAP_SCALE_M,)
 
 
+DERIVS_PER_PROBLEM = 16  # the kernel's outputs kept per problem (an SCP evaluates a handful of iterates)
+
+
+def _derivs(x, p):
+    """The interaction kernel's per-step (values, gradients, Hessians) at controls x (2F,) on
+    ``p``, kept per problem by x's bytes: the rational density asks again at the MPC's
+    optimum, an iterate the SCP has already evaluated (the kernel is deterministic, so a kept
+    result is the one it would compute again). Callers must not edit them."""
+    from particlepred.planning import _kernels
+
+    x = np.asarray(x, dtype=np.float64)
+    kept = p.cache.setdefault("derivs", {})
+    key = (x.shape, x.tobytes())
+    if key not in kept:
+        F = p.n
+        Bs, Bd = rollout_matrices(F, p.dt)
+        s, d = p.s_nom + Bs @ x[:F], p.d_nom + Bd @ x[F:]  # the rollout's positions (rollout())
+        if len(kept) >= DERIVS_PER_PROBLEM:
+            kept.clear()  # a bounded memory (a long SLSQP run on one problem)
+        kept[key] = _kernels.interaction_derivs(s, d, *_path_args(p))
+    return kept[key]
+
+
 @lru_cache(maxsize=64)
 def _step_jacobian(F, dt):
     """B (F, 2, 2F): ∂(s_t, d_t)/∂x of the linear rollout (read-only)."""
@@ -47,7 +70,9 @@ def to_block(u):
 def from_block(x):
     """x (..., 2F) -> controls (..., F, 2)."""
     F = x.shape[-1] // 2
-    return np.stack([x[..., :F], x[..., F:]], -1)
+    u = np.empty(x.shape[:-1] + (F, 2), dtype=x.dtype)  # filled in place: np.stack's numbers, fewer calls
+    u[..., 0], u[..., 1] = x[..., :F], x[..., F:]
+    return u
 
 
 class Cost:
@@ -79,15 +104,18 @@ class Cost:
         r = M @ x + offsets(self.names, p)
         return float(np.dot(self.w_quad, (r**2).sum(-1))), 2 * np.einsum("k,kti,kt->i", self.w_quad, M, r)
 
+    def quad_value(self, x, p):
+        """C_q at x (2F,): :meth:`quad_parts`'s value without its gradient (the SCP's merit
+        function needs the value only)."""
+        r = stacked_matrices(self.names, p.n, p.dt) @ x + offsets(self.names, p)
+        return float(np.dot(self.w_quad, (r**2).sum(-1)))
+
     def nonlinear(self, x, p, hessian=False):
         """Unweighted (Σ_t φ (2,), ∇ (2, 2F), ∇² (2, 2F, 2F) or None) of the interaction and the
         collision feature at x."""
-        from particlepred.planning import _kernels
-
         F = p.n
         Bs, Bd = rollout_matrices(F, p.dt)
-        s, d = p.s_nom + Bs @ x[:F], p.d_nom + Bd @ x[F:]  # the rollout's positions (rollout())
-        phi, g, h = _kernels.interaction_derivs(s, d, *_path_args(p))
+        phi, g, h = _derivs(x, p)
         grad = np.concatenate([g[:, :, 0].T @ Bs, g[:, :, 1].T @ Bd], -1)
         if not hessian:
             return phi.sum(0), grad, None

@@ -117,17 +117,21 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
     shared = {}  # the footprints and the ego's circles depend on the window and the plan, not the route
     for k, w in enumerate(idx):
         path = routeset.paths[int(a["pred_route"][w] if routes is None else routes[k])]
-        s0, d0 = (float(c[0]) for c in path.to_frenet(x[k, [0, 3]][None]))
+        # the state's position, the history and the extrapolation (if any) projected in one call:
+        # the kernel projects each point on its own, so these are the numbers of three calls
+        pts = [x[k, [0, 3]][None], hist[k]] + ([] if ext is None else [ext[k]])
+        s_all, d_all = path.to_frenet(np.concatenate(pts))
+        s0, d0 = float(s_all[0]), float(d_all[0])
         th, kap = path.heading_at(s0), path.curvature_at(s0)
         tan, nor = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
         vel, acc = x[k, [1, 4]], x[k, [2, 5]]
         v0 = float(vel @ tan / max(1.0 - kap * d0, 0.2))
         if ext is not None:
-            s_nom, d_nom = path.to_frenet(ext[k])
+            s_nom, d_nom = s_all[1 + H :], d_all[1 + H :]
         else:
             s_nom = s0 + v0 * t + 0.5 * float(acc @ tan) * t**2
             d_nom = d0 + float(vel @ nor) * t
-        s_hist = path.to_frenet(hist[k])[0]
+        s_hist = s_all[1 : 1 + H]
         plan = np.asarray(a["ego_xy"][w, H : H + F] if ego_xy is None else ego_xy[k], dtype=np.float64)
         key = (int(w), plan.tobytes())
         if key not in shared:

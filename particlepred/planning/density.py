@@ -96,8 +96,13 @@ class RationalDensity:
         Bs, Bd = rollout_matrices(F, problem.dt)
         css, cdd = Bs @ cov_x[:F, :F] @ Bs.T, Bd @ cov_x[F:, F:] @ Bd.T
         csd = Bs @ cov_x[:F, F:] @ Bd.T
-        cov_sd = np.stack([np.stack([np.diag(css), np.diag(csd)], -1), np.stack([np.diag(csd), np.diag(cdd)], -1)], -2)
-        return cls(problem, x, cov_x, np.stack([result.s, result.d], -1), cov_sd)
+        # filled in place: the same numbers as stacking the diagonals, in fewer numpy calls
+        cov_sd = np.empty((F, 2, 2))
+        cov_sd[:, 0, 0], cov_sd[:, 1, 1] = np.diagonal(css), np.diagonal(cdd)
+        cov_sd[:, 0, 1] = cov_sd[:, 1, 0] = np.diagonal(csd)
+        mean_sd = np.empty((F, 2))
+        mean_sd[:, 0], mean_sd[:, 1] = result.s, result.d
+        return cls(problem, x, cov_x, mean_sd, cov_sd)
 
     def sample(self, n, rng):
         """n draws: (s, d) (n, F, 2), xy (n, F, 2) and the share of draws the bounds clipped.
@@ -128,10 +133,13 @@ class RationalDensity:
         s, d = path.to_frenet(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
         th, kap = path.heading_at(s), path.curvature_at(s)
         scale = 1.0 - kap * d
-        # J = ∂(s, d)/∂(x, y): rows t / (1 − κd) and n
-        J = np.stack([np.stack([np.cos(th) / scale, np.sin(th) / scale], -1),
-                      np.stack([-np.sin(th), np.cos(th)], -1)], -2)
-        return np.stack([s, d], -1), J, np.abs(1.0 / scale)
+        # J = ∂(s, d)/∂(x, y): rows t / (1 − κd) and n (filled in place: fewer numpy calls than stacking)
+        cos, sin = np.cos(th), np.sin(th)
+        J = np.empty(s.shape + (2, 2))
+        J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = cos / scale, sin / scale, -sin, cos
+        sd = np.empty(s.shape + (2,))
+        sd[:, 0], sd[:, 1] = s, d
+        return sd, J, np.abs(1.0 / scale)
 
     def logpdf_xy(self, t, xy, path, obs_cov=None):
         """Log density at step ``t`` (0-based) of Cartesian points (K, 2) -> (K,).

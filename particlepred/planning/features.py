@@ -118,17 +118,30 @@ class PlanProblem:
     @property
     def v_nom(self):
         """Nominal speed along the path (F,)."""
-        return self._cached("v_nom", lambda: np.diff(self.s_nom, prepend=self.s0) / self.dt)
+        return self._cached("v_nom", lambda: _diff_from(self.s0, self.s_nom) / self.dt)
 
     @property
     def w_nom(self):
         """Nominal lateral speed (F,)."""
-        return self._cached("w_nom", lambda: np.diff(self.d_nom, prepend=self.d0) / self.dt)
+        return self._cached("w_nom", lambda: _diff_from(self.d0, self.d_nom) / self.dt)
 
     @property
     def a_nom(self):
         """Nominal acceleration along the path (F,)."""
-        return self._cached("a_nom", lambda: np.diff(self.v_nom, prepend=self.v0) / self.dt)
+        return self._cached("a_nom", lambda: _diff_from(self.v0, self.v_nom) / self.dt)
+
+
+def _diff_from(first, a):
+    """``np.diff(a, prepend=first)``: for a float ``first`` and a float64 1-D ``a`` (every
+    problem's), the same subtractions without np.diff's argument handling (about 5 µs a call,
+    nine calls a filter step)."""
+    a = np.asarray(a)
+    if not isinstance(first, float) or a.ndim != 1 or not len(a) or a.dtype != np.float64:
+        return np.diff(a, prepend=first)
+    out = np.empty(len(a))
+    out[0] = a[0] - first
+    np.subtract(a[1:], a[:-1], out=out[1:])
+    return out
 
 
 @lru_cache(maxsize=64)

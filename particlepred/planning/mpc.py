@@ -92,6 +92,7 @@ class _OSQPSubproblem:
         self.P = sparse.coo_matrix((self.P0[iu], iu), shape=(n, n)).tocsc()
         self._rows, self._cols = self.P.indices.copy(), np.repeat(np.arange(n), np.diff(self.P.indptr))
         self._curved = False
+        self._restart_x = None  # a restart not yet passed to the solver (see restart)
         L = np.tril(np.ones((F, F)))
         self.A = sparse.vstack([sparse.eye(2 * F), sparse.csc_matrix(np.hstack([dt * L, np.zeros((F, F))]))],
                                format="csc")
@@ -114,8 +115,17 @@ class _OSQPSubproblem:
 
     def restart(self, x):
         """Forget the last problem's solution: the solver warm-starts from ``x`` (2F,) and zero
-        duals, so a problem's optimum does not depend on which problem was solved before."""
-        self.solver.warm_start(x=np.asarray(x, dtype=np.float64), y=np.zeros(3 * self.F))
+        duals, so a problem's optimum does not depend on which problem was solved before.
+
+        The restart reaches the solver just before its next use in :meth:`solve`: most problems
+        are solved in closed form and never use it. Where one does, the solver gets the same
+        calls in the same order as with an immediate restart; where none does, a restart it
+        never got changes nothing (the next one overwrites its state)."""
+        self._restart_x = np.array(x, dtype=np.float64)  # a copy: the caller may go on to edit its own
+
+    def _restart_now(self):
+        x, self._restart_x = self._restart_x, None
+        self.solver.warm_start(x=x, y=np.zeros(3 * self.F))
         self.solver.update_settings(rho=RHO0)  # OSQP adapts its step size across solves: start it afresh
 
     def solve(self, q_lin, lo, hi, vlo, H_extra=None):
@@ -124,6 +134,8 @@ class _OSQPSubproblem:
             x = -self.P0_inv @ q_lin
             if (x >= lo).all() and (x <= hi).all() and (self.dt * (self.L @ x[: self.F]) >= vlo).all():
                 return x, "optimal"
+        if getattr(self, "_restart_x", None) is not None:  # (getattr: a solver pickled before it had one)
+            self._restart_now()
         if H_extra is not None or self._curved:
             P = self.P0 if H_extra is None else self.P0 + H_extra
             self.solver.update(Px=P[self._rows, self._cols])
@@ -222,9 +234,13 @@ class MPC:
         u = np.asarray(u, dtype=np.float64)
         if u.shape != (self.F, 2) or not np.isfinite(u).all():
             return False
-        x = to_block(u)
+        return self._feasible_x(to_block(u), p, tol)
+
+    def _feasible_x(self, x, p, tol=1e-6):
+        """:meth:`feasible` of finite controls in block layout x (2F,)."""
         lo, hi, vlo = bounds(p)
-        return bool((x >= lo - tol).all() and (x <= hi + tol).all() and (self.dt * np.cumsum(u[:, 0]) >= vlo - tol).all())
+        return bool((x >= lo - tol).all() and (x <= hi + tol).all()
+                    and (self.dt * np.cumsum(x[: self.F]) >= vlo - tol).all())
 
     def _result(self, x, p, fallback, status, it, t0, cost=None):
         u = from_block(x)
@@ -239,13 +255,21 @@ class MPC:
             return None, "infeasible trust region"
         lin = g_int - 2 * self.rho * x_k
         if self.backend == "osqp":
-            M = stacked_matrices(self.cost.names, p.n, p.dt)
-            q = 2 * np.einsum("k,kti,kt->i", self.cost.w_quad, M, offsets(self.cost.names, p)) + lin
+            q = self._quad_linear(p) + lin
             if h_int is not None:  # SQP: the safety terms' (convexified) curvature around x_k
                 q = q - h_int @ x_k
             return self.sub.solve(q, lo, hi, vlo, h_int)
         # cvxpy: rho ||x||^2 - 2 rho x_k.x == rho ||x - x_k||^2 up to a constant
         return self.sub.solve(offsets(self.cost.names, p), lin, lo, hi, vlo, h_int, x_k)
+
+    def _quad_linear(self, p):
+        """The quadratic part's linear term 2 Σ_k w_k M_kᵀ c_k (2F,) on ``p``: the same at every
+        SCP iterate, so made once per problem (and cost: a problem may meet several)."""
+        key = ("quad_linear", self.cost.names, self.cost.w_quad.tobytes())
+        if key not in p.cache:
+            M = stacked_matrices(self.cost.names, p.n, p.dt)
+            p.cache[key] = 2 * np.einsum("k,kti,kt->i", self.cost.w_quad, M, offsets(self.cost.names, p))
+        return p.cache[key]
 
     def optimum(self, p, u0=None):
         """Solve one problem; never raises on a bad problem (returns the flagged nominal).
@@ -262,7 +286,7 @@ class MPC:
                 self.sub.restart(x)
             best = x
             best_c, best_g, best_h = self._cost_grad(best, p)
-            best_ok = self.feasible(from_block(best), p)
+            best_ok = bool(np.isfinite(best).all()) and self._feasible_x(best, p)
             delta, status, it, converged = 1.0, "max_iter", 0, False
             for it in range(1, self.max_iter + 1):
                 cand, st = self._subsolve(best, best_g, p, delta, best_h)
@@ -317,7 +341,7 @@ class MPC:
         iterations to SLSQP's optimum on a parked-ego problem where linearising alone stopped 1 %
         above it after 15); it is used only while the footprints overlap (the collision term above
         1e-6), elsewhere the interaction is linearised."""
-        cq, _ = self.cost.quad_parts(x, p)
+        cq = self.cost.quad_value(x, p)
         w = self.cost.w_nl
         if not w.any():
             return cq, np.zeros_like(x), None
@@ -336,11 +360,15 @@ def path_xy(p, s, d):
     kernels' interpolation (end segments extended, heading included)."""
     s, d = np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64)
     S, P, TH = p.path_s, p.path_xy, p.path_heading
-    i = np.clip(np.searchsorted(S, s) - 1, 0, len(S) - 2)
+    # minimum/maximum: np.clip's argument handling costs more than the clipping, for the same integers
+    i = np.minimum(np.maximum(np.searchsorted(S, s) - 1, 0), len(S) - 2)
     q = (s - S[i]) / (S[i + 1] - S[i])
     ang = TH[i] + q * (TH[i + 1] - TH[i])
-    n = np.stack([-np.sin(ang), np.cos(ang)], -1)
-    return P[i] + q[..., None] * (P[i + 1] - P[i]) + d[..., None] * n
+    # each coordinate on its own: the same arithmetic as the stacked (..., 2) form, in fewer numpy calls
+    x, y = (P[i, k] + q * (P[i + 1, k] - P[i, k]) + d * nk for k, nk in ((0, -np.sin(ang)), (1, np.cos(ang))))
+    out = np.empty(x.shape + (2,))
+    out[..., 0], out[..., 1] = x, y
+    return out
 
 
 def scipy_optimum(mpc, p, u0=None):

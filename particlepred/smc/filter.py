@@ -612,8 +612,13 @@ class PredictionFilter:
         n_k = len(lrn.keep)
         cand_xy = np.concatenate([lrn.pred_xy[lrn.keep], xy_r], 0)
         cand_sd = np.concatenate([np.stack([lrn.s, lrn.d], -1), sd_r], 0)
-        r_used = np.unique(idx[idx >= n_k])  # of the rational draws, only the resampled ones need the frame
-        r_used = r_used[np.isnan(cand_sd[r_used, 0, 0])]  # made off the frame's path: project them
+        # of the rational draws, only the resampled ones need the frame, and of those only the ones
+        # made off the frame's path (NaN): project them (a mask, in index order: np.unique's
+        # argument handling cost more than the rest of this)
+        r_used = np.zeros(len(cand_xy), bool)
+        r_used[idx] = True
+        r_used[:n_k] = False
+        r_used = np.flatnonzero(r_used & np.isnan(cand_sd[:, 0, 0]))
         if len(r_used):
             cand_sd[r_used] = np.stack(rat.path.to_frenet(cand_xy[r_used]), -1)
         cand_sd[..., 0] -= s0

@@ -57,7 +57,7 @@ class GridSummary:
         cdf = np.concatenate([[0.0], np.cumsum(p) / p.sum()])
         out = []
         for q in ((1 - mass) / 2, 1 - (1 - mass) / 2):
-            k = int(np.clip(np.searchsorted(cdf, q, side="left"), 1, len(p)))  # the cell where the CDF reaches q
+            k = min(max(int(np.searchsorted(cdf, q, side="left")), 1), len(p))  # the cell where the CDF reaches q
             frac = (q - cdf[k - 1]) / (cdf[k] - cdf[k - 1]) if cdf[k] > cdf[k - 1] else 0.0
             out.append(round(float(edges[k - 1] + frac * (edges[k] - edges[k - 1])), 12))
         return out[0], out[1]
