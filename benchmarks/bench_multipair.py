@@ -1,7 +1,7 @@
 """Latency of one multi-pair tick at N = 1000 for K = 1, 4, 16 and 32 pairs, and the CVAE's own
 sampling pass over the same K windows.
 
-Run: ``python benchmarks/bench_multipair.py [--ticks 20] [--json OUT]``.
+Run: ``python benchmarks/bench_multipair.py [--ticks 20] [--workers 2] [--json OUT]``.
 
 The pairs are the interacting pairs of the embedded recording vehicle_tracks_033
 (:func:`~particlepred.scenes.build.build_scenes`), streamed as 10 Hz
@@ -19,6 +19,12 @@ plans: each ego's recorded future, as in bench_filter.py). ``cvae_pass_p50_ms`` 
 sampling pass (condition, prior draw, decoder) over the same K windows × N particles in one
 call, timed right after each tick so that both see the same load on this shared machine.
 torch runs on one thread.
+
+With ``--workers W`` (default 2; 0 skips it) the same ticks are also run, in the same run, by a
+:class:`~particlepred.smc.parallel.ParallelMultiPairFilter` of W worker processes (each on one
+torch thread), given the same observations and plans: ``parallel.tick_p50_ms`` etc. in the
+JSON, and ``parallel.identical``, whether every pair's particle set, weights and ρ equal the
+one-process filter's bit for bit at every tick.
 """
 
 import argparse
@@ -35,6 +41,7 @@ from particlepred.resources import data_dir
 from particlepred.scenes.build import build_scenes
 from particlepred.scenes.selection import Criteria
 from particlepred.smc.multipair import MultiPairFilter
+from particlepred.smc.parallel import ParallelMultiPairFilter
 
 warnings.filterwarnings("ignore")
 N = 1000
@@ -92,9 +99,19 @@ def _plans(instances, rows, t_ms):
     return plans
 
 
+def _same(a, b):
+    """Two pairs' results (StepResult or None) with the same particles, weights and ρ, bit for bit."""
+    if a is None or b is None:
+        return a is None and b is None
+    return (np.array_equal(a.pred_xy, b.pred_xy) and np.array_equal(a.weights, b.weights)
+            and np.array_equal(a.rho_posterior, b.rho_posterior) and a.p_rational_now == b.p_rational_now)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=20, help="timed model-step ticks per K")
+    ap.add_argument("--workers", type=int, default=2, help="also time a ParallelMultiPairFilter of this many "
+                                                            "processes (0: skip)")
     ap.add_argument("--json", help="also write the medians here")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -110,23 +127,34 @@ def main():
           f"{len({p for p, _ in instances})} of them (replicated: ids + 1000 (i + 1), time-shifted)")
     out = {"k": list(KS), "tick_p50_ms": [], "tick_p90_ms": [], "cvae_pass_p50_ms": [], "n": N,
            "stages_p50_ms": [], "replicated": True}
+    par_out = {"workers": args.workers, "tick_p50_ms": [], "tick_p90_ms": [], "identical": True}
     g = torch.Generator().manual_seed(0)
     for K in KS:
         inst = instances[:K]
         m = MultiPairFilter(pred, m0.cost_model, rs, n_particles=N, seed=0)
-        m.track([(e + 1000 * (i + 1), p + 1000 * (i + 1)) for i, ((e, p), _) in enumerate(inst)])
-        ticks, passes, stages = [], [], {}
+        keys = [(e + 1000 * (i + 1), p + 1000 * (i + 1)) for i, ((e, p), _) in enumerate(inst)]
+        m.track(keys)
+        par = (ParallelMultiPairFilter(pred, m0.cost_model, rs, n_particles=N, seed=0, workers=args.workers).track(keys)
+               if args.workers else None)
+        ticks, passes, stages, par_ticks = [], [], {}, []
         for t_ms in range(0, warm_ms + 200 * (args.ticks + 1), 100):
             z, plans = _frame(inst, rows, t_ms), _plans(inst, rows, t_ms)
             t = time.perf_counter()
             res = m.update(z, plans)
             dt = time.perf_counter() - t
+            if par is not None:  # the same tick over the workers, right after: the same load
+                t = time.perf_counter()
+                res_par = par.update(z, plans)
+                par_dt = time.perf_counter() - t
+                par_out["identical"] &= all(_same(res[k], res_par[k]) for k in res)
             stepped = [r for r in res.values() if r is not None]
             if t_ms <= warm_ms or not stepped:
                 continue
             if len(stepped) != K:
                 raise SystemExit(f"K = {K}: only {len(stepped)} pairs stepped at t = {t_ms} ms")
             ticks.append(dt)
+            if par is not None:
+                par_ticks.append(par_dt)
             for name in ("features", "cvae_pass", "futures", "pairs"):
                 stages.setdefault(name, []).append(m.timings[name])
             for name in ("ratio_update", "mpc_and_density", "rational_draws", "weights", "resample",
@@ -150,7 +178,16 @@ def main():
               f"tick / pass {p50 / c50:4.1f} over {len(ticks)} ticks")
         for k, v in out["stages_p50_ms"][-1].items():
             print(f"    {k:<28} {v:8.2f} ms")
+        if par is not None:
+            par.close()
+            q50, q90 = (1e3 * float(v) for v in (np.median(par_ticks), np.percentile(par_ticks, 90)))
+            par_out["tick_p50_ms"].append(q50)
+            par_out["tick_p90_ms"].append(q90)
+            print(f"    {args.workers} worker processes: tick p50 {q50:7.1f} ms, p90 {q90:7.1f} ms "
+                  f"({p50 / q50:.2f}x the one-process tick); identical so far: {par_out['identical']}")
     out["tick_over_cvae_pass"] = [a / b for a, b in zip(out["tick_p50_ms"], out["cvae_pass_p50_ms"])]
+    if args.workers:
+        out["parallel"] = par_out
     if args.json:
         from particlepred._atomic import atomic_path
 

@@ -44,6 +44,7 @@ _LAZY = {
     "Recorder": "particlepred.smc.recorder",
     "PairHistory": "particlepred.scenes.history",
     "MultiPairFilter": "particlepred.smc.multipair",
+    "ParallelMultiPairFilter": "particlepred.smc.parallel",
     "Observation": "particlepred.smc.observation",
     "CostModel": "particlepred.planning.costmodel",
     "CVAEPredictor": "particlepred.learning.predictor",

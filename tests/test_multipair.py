@@ -2,15 +2,12 @@
 its own PredictionFilter (seeded with pair_seed) whatever the other pairs tracked."""
 
 import copy
-import csv
 import dataclasses
 import pickle
 
 import numpy as np
 import pytest
 
-from particlepred.adapters import from_interaction_row
-from particlepred.resources import data_dir
 from particlepred.smc.filter import PredictionFilter, StepResult
 from particlepred.smc.multipair import MultiPairFilter, pair_seed
 from particlepred.smc.status import STEPPED, UpdateReason
@@ -20,25 +17,6 @@ N = 100
 # the roles of the first swapped
 PAIRS = [(61, 68), (66, 68), (70, 77), (68, 61)]
 FIELDS = [f.name for f in dataclasses.fields(StepResult)]
-
-
-@pytest.fixture(scope="module")
-def frames():
-    """The recording's 10 Hz frames from 92.0 s to 95.9 s, every vehicle seen then."""
-    path = data_dir() / "recorded_trackfiles" / "DR_USA_Roundabout_FT" / "vehicle_tracks_033.csv"
-    out = {}
-    with open(path, newline="") as fh:
-        for row in csv.DictReader(fh):
-            t = int(row["timestamp_ms"])
-            if 92000 <= t < 96000:
-                out.setdefault(t, []).append(from_interaction_row(row))
-    return [out[t] for t in sorted(out)]
-
-
-@pytest.fixture(scope="module")
-def artifacts():
-    f = PredictionFilter.from_pretrained(n_particles=N)
-    return f.predictor, f.cost_model, f.routeset
 
 
 def _multi(artifacts, pairs, seed=0):

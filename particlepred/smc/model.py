@@ -53,6 +53,26 @@ RATIONALS = ("irl", "null")
 SAFETY_CUTOFF_M = 20.0  # footprints farther apart add < exp(-20) per circle pair to the safety cost
 
 
+def check_plan(ego_plan, n_future):
+    """An ego plan as (n_future, 2) floats and whether it was replaced: ``(plan, False)``, or
+    ``(None, True)`` for a non-finite plan (the filter flags it and the ego's marginal stands
+    in), or ``(None, False)`` for no plan. A wrong shape raises ValueError, before anything is drawn.
+
+    Examples
+    --------
+    >>> check_plan([[0.0, 0.0]] * 5, 5)[0].shape
+    (5, 2)
+    >>> check_plan([[0.0, float("nan")]] * 5, 5)
+    (None, True)
+    """
+    if ego_plan is None:
+        return None, False
+    plan = np.asarray(ego_plan, dtype=np.float64)
+    if plan.shape != (n_future, 2):
+        raise ValueError(f"ego_plan must have shape ({n_future}, 2), got {plan.shape}")
+    return (plan, False) if np.isfinite(plan).all() else (None, True)
+
+
 def _shifted(u):
     """A previous optimum shifted by one step, its last control repeated (the MPC drops it for
     zero controls when it is infeasible from the new state)."""
@@ -186,14 +206,8 @@ class PairModel:
         return self.predictor.n_future
 
     def check_plan(self, ego_plan):
-        """The plan as (F, 2) floats, or None; a wrong shape raises before anything is drawn,
-        a non-finite plan returns None (the filter flags it and the ego's marginal stands in)."""
-        if ego_plan is None:
-            return None, False
-        plan = np.asarray(ego_plan, dtype=np.float64)
-        if plan.shape != (self.n_future, 2):
-            raise ValueError(f"ego_plan must have shape ({self.n_future}, 2), got {plan.shape}")
-        return (plan, False) if np.isfinite(plan).all() else (None, True)
+        """:func:`check_plan` for this model's horizon."""
+        return check_plan(ego_plan, self.n_future)
 
     def learned(self, one, plan, generator):
         """N CVAE samples of window 0 of ``one``, those consistent with ``plan`` kept."""

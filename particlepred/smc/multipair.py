@@ -101,6 +101,32 @@ def _pair_key(pair):
     return key
 
 
+def state_pair(state):
+    """The ``(ego, pred)`` key a pair's :meth:`MultiPairFilter.state_dict` names; a one-line
+    :class:`~particlepred.errors.DataError` where it names none."""
+    import json
+
+    pair = state.get("pair") if isinstance(state, dict) else None
+    try:
+        pair = json.loads(pair.item() if isinstance(pair, np.ndarray) else pair)
+    except (TypeError, ValueError, AttributeError):
+        pair = None
+    if not (isinstance(pair, list) and len(pair) == 2):
+        raise DataError("state_dict: names no pair (a MultiPairFilter restores one pair's state)")
+    return _pair_key(pair)
+
+
+def retrack(filt, tracked, pairs):
+    """Make ``filt`` (a multi-pair filter whose pairs are the keys of ``tracked``) track exactly
+    ``pairs``, with its ``drop_pair`` and ``add_pair``: the others carry on. Returns ``filt``."""
+    keys = [_pair_key(p) for p in pairs]
+    for key in [k for k in tracked if k not in set(keys)]:
+        filt.drop_pair(*key)
+    for key in keys:
+        filt.add_pair(*key)
+    return filt
+
+
 def _stack(batches):
     """One :class:`~particlepred.learning.features.Batch` of several (their windows in order)."""
     first = batches[0]
@@ -254,12 +280,7 @@ class MultiPairFilter:
     def track(self, pairs):
         """Track exactly ``pairs`` (an iterable of ``(ego_id, pred_id)``): new ones are added,
         those no longer listed dropped, the others carry on. Returns the filter."""
-        keys = [_pair_key(p) for p in pairs]
-        for key in [k for k in self.filters if k not in set(keys)]:
-            self.drop_pair(*key)
-        for key in keys:
-            self.add_pair(*key)
-        return self
+        return retrack(self, self.filters, pairs)
 
     def _plans(self, plans):
         """``plans`` (a dict pair -> (F, 2) plan or None) checked before anything changes."""
@@ -411,18 +432,9 @@ class MultiPairFilter:
         pair continues on the shared buffer as it is. The state is checked whole first (a
         one-line :class:`~particlepred.errors.DataError`), nothing changes on a bad one.
         """
-        import json
-
         from particlepred.smc.state import apply_state, read_state
 
-        pair = state.get("pair") if isinstance(state, dict) else None
-        try:
-            pair = json.loads(pair.item() if isinstance(pair, np.ndarray) else pair)
-        except (TypeError, ValueError, AttributeError):
-            pair = None
-        if not (isinstance(pair, list) and len(pair) == 2):
-            raise DataError("state_dict: names no pair (a MultiPairFilter restores one pair's state)")
-        key = _pair_key(pair)
+        key = state_pair(state)
         f = self.filters.get(key) or self._new_filter(key)
         new = read_state(f, state)  # raises before anything changes
         if not buffer:
