@@ -137,3 +137,17 @@ def staged_dir(path):
         if os.path.exists(tmp):
             shutil.rmtree(tmp, ignore_errors=True)
         release(tmp)
+
+
+def as_worker():
+    """In a worker process: Ctrl-C is left to the parent (a terminal sends it to the whole
+    process group; the parent decides what an interrupt ends), and the worker dies with the
+    parent (Linux: PR_SET_PDEATHSIG), so an interrupted or killed parent leaves none behind."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # another libc: the parent's own shutdown still ends them
+            pass

@@ -74,7 +74,10 @@ def test_bad_plans_change_nothing_and_odd_observations_are_flagged_to_their_pair
         for k, z in enumerate(frames[12:26], 12):
             if k == 20:
                 z = [dataclasses.replace(o, x=float("nan")) if o.track_id == bad_track else o for o in z]
-            a, b = par.update(z), ser.update(z)
+            # any array-like plan is taken, as the one-process filter takes it (a memoryview too:
+            # it is sent as an array, so no worker's request can fail to pickle after another's)
+            plans = None if (p0 := _plan(z, PAIRS[1][0])) is None else {PAIRS[1]: memoryview(p0)}
+            a, b = par.update(z, plans), ser.update(z, plans)
             _agree(a, b, par, ser)  # as if the refused plans had never been given
             if k == 20:
                 s = par.status[PAIRS[2]]
@@ -91,19 +94,36 @@ def test_checkpoints_and_pickles_carry_on_bit_for_bit(frames, artifacts):
         sd = par.state_dict(PAIRS[1])
         with pickle.loads(pickle.dumps(par)) as again, \
                 ParallelMultiPairFilter(*artifacts, n_particles=N, seed=0, workers=2) as restored:
-            assert again.owner == par.owner
-            restored.load_state_dict(sd, buffer=True)
+            assert again.owner == par.owner and list(again.status) == list(par.status)
+            assert all(_same_status(again.status[p], par.status[p]) for p in par.status)
+            restored.load_state_dict(sd, buffer=True)  # on worker 0; worker 1 is given the buffer
+            restored.add_pair(*PAIRS[3])  # on worker 1: it reads the checkpoint's observations
+            mirror = MultiPairFilter(*artifacts, n_particles=N, seed=0).load_state_dict(sd, buffer=True)
+            mirror.add_pair(*PAIRS[3])
+            assert restored.owner == {PAIRS[1]: 0, PAIRS[3]: 1}
             single = PredictionFilter(*artifacts, n_particles=N, seed=0).load_state_dict(sd)
+            n_late = 0
             for z in frames[18:30]:
                 a, b, c = par.update(z), again.update(z), ser.update(z)
-                r, d = single.update(z), restored.update(z)
+                r, d, e = single.update(z), restored.update(z), mirror.update(z)
                 _agree(a, c, par, ser)
+                _agree(d, e, restored, mirror)
+                n_late += d[PAIRS[3]] is not None
                 assert all(_same(a[p], b[p]) for p in PAIRS[:3])
                 assert _same(a[PAIRS[1]], r) and _same(r, d[PAIRS[1]])
+            assert n_late >= 4  # the pair on worker 1 stepped on the checkpoint's buffer
             from particlepred.errors import DataError
 
             with pytest.raises(DataError, match="names no pair"):
                 restored.load_state_dict({k: v for k, v in sd.items() if k != "pair"})
+            # refused in the worker (the pair is named, the rest is not a state): raised here,
+            # nothing changed, and the next tick is in step
+            broken = dict(sd, **{k: np.zeros(3) for k in sd if k not in ("pair", "format")})
+            with pytest.raises(DataError):
+                restored.load_state_dict(broken)
+            with pytest.raises(DataError):
+                mirror.load_state_dict(broken)
+            _agree(restored.update(frames[30]), mirror.update(frames[30]), restored, mirror)
 
 
 def test_a_lost_worker_and_a_closed_filter_say_so(frames, artifacts):
@@ -117,7 +137,35 @@ def test_a_lost_worker_and_a_closed_filter_say_so(frames, artifacts):
     par._procs[1].join(10)
     with pytest.raises(ParticlepredError, match="pair worker 1 .* is gone"):
         par.update(frames[1])
+    with pytest.raises(ParticlepredError, match="pair worker 1 .* is gone"):  # every later call says so
+        par.state_dict(PAIRS[0])
+    procs = list(par._procs)
     par.close()
     par.close()  # idempotent
+    assert not any(p.is_alive() for p in procs)
     with pytest.raises(ParticlepredError, match="closed"):
         par.update(frames[2])
+    with pytest.raises(ValueError, match="buffer"):
+        ParallelMultiPairFilter(*artifacts, n_particles=N, workers=1, buffer=None)
+
+
+def test_an_error_in_a_tick_stops_the_filter_and_ctrl_c_spares_the_workers(frames, artifacts):
+    par = ParallelMultiPairFilter(*artifacts, n_particles=N, seed=0, workers=2).track(PAIRS[:2])
+    with par:
+        for z in frames[:12]:
+            par.update(z)
+        for p in par._procs:  # a terminal's Ctrl-C goes to the whole process group
+            os.kill(p.pid, signal.SIGINT)
+        r = par.update(frames[12])
+        assert all(p.is_alive() for p in par._procs) and set(r) == set(PAIRS[:2])
+        conn = par._conns[1]  # a Ctrl-C in this process between the two workers' requests
+        conn.send = _interrupt
+        with pytest.raises(KeyboardInterrupt):
+            par.update(frames[13])
+        del conn.send
+        with pytest.raises(ParticlepredError, match="state is unknown"):  # worker 0 stepped, worker 1 did not
+            par.update(frames[14])
+
+
+def _interrupt(*args):
+    raise KeyboardInterrupt

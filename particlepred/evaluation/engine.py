@@ -149,16 +149,9 @@ def _init_worker(threads, warm=None):
     (Linux: PR_SET_PDEATHSIG), so an interrupted run leaves no worker behind, and the warm-up
     ``warm = (fn, arg)``: ``fn(arg)``, the imports and loads its shards will need, done while the
     parent still prepares them (a failure there is left for the shard itself to report)."""
-    import signal
+    from particlepred._interrupt import as_worker
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
-        except (OSError, AttributeError):  # another libc: the pool's own shutdown still ends them
-            pass
+    as_worker()
     import warnings
 
     # a data warning (a recorded yaw turned round) as one line, once per message, as the CLI

@@ -21,7 +21,18 @@ batching. A vehicle's computer has cores to spare; this filter spreads the pairs
 :func:`~particlepred.smc.multipair.pair_seed`, whatever the number of workers and whichever
 worker holds it: a MultiPairFilter's pair does not depend on the other pairs it tracks
 (:mod:`~particlepred.smc.multipair`), and every worker sees the same observations in the same
-order. ``tests/test_parallel.py`` checks it.
+order. ``tests/test_parallel.py`` checks it. Two conditions: ``batch_features=False`` (the
+default; batched features round with the number of pairs a worker holds), and a comparison
+filter that runs torch on one thread, as the workers do (torch's sums round with its thread
+count).
+
+**Failures.** An error a worker raises comes back and is raised here, the worker carrying on
+(a bad checkpoint changes nothing). Three things leave the workers out of step with each other
+and make every later call raise, in one line, that the filter must be closed and started
+again: a worker that dies (killed, out of memory: it takes its pairs with it), an error in any
+worker during a tick (the others went on), and a call cut short (Ctrl-C) after a request that
+changes a worker's state was sent. Ctrl-C itself reaches only this process: the workers ignore
+it, and die with this process.
 
 **Processes.** The workers are started with the ``spawn`` method, because torch's and OpenMP's
 thread pools do not survive a ``fork``. Each runs torch on one thread: two threads on a busy
@@ -30,8 +41,7 @@ this process; :meth:`~ParallelMultiPairFilter.close` (or a ``with`` block) ends 
 Starting them costs a few seconds (each imports torch and loads the models), once. Give at most
 one worker per free core: this process only waits while they step. A script that builds one
 does so under ``if __name__ == "__main__":``, as ``spawn`` re-imports the main module in every
-worker. A worker that dies (killed, out of memory) takes its pairs with it: every later call
-raises a one-line :class:`~particlepred.errors.ParticlepredError` naming it.
+worker.
 
 Examples
 --------
@@ -51,6 +61,8 @@ import pickle
 import time
 from collections import deque
 
+import numpy as np
+
 from particlepred.errors import ParticlepredError
 from particlepred.smc.filter import PredictionFilter
 from particlepred.smc.model import check_plan
@@ -69,6 +81,8 @@ def _update(m, z, plans):
     return out, m.status, list(m.flags), m.timings
 
 
+# the requests that change a worker's state
+_CHANGES = ("add", "drop", "update", "load_state_dict", "set_buffer")
 # what a worker does for each request: (its MultiPairFilter, *arguments) -> the reply
 _OPS = {
     "add": lambda m, key: m.add_pair(*key) and None,
@@ -83,34 +97,49 @@ _OPS = {
 }
 
 
+START_TIMEOUT_S = 300.0  # a worker that has not loaded its filter by then is refused
+
+
 def _serve(conn, blob):
-    """A worker's loop: unpickle its MultiPairFilter, then answer requests until told to close."""
+    """A worker's loop: load its MultiPairFilter, then answer requests until told to close.
+    Every reply carries its request's sequence number, so that the parent can drop a reply
+    it stopped waiting for (an interrupted call) instead of taking it for the next one's."""
+    from particlepred._interrupt import as_worker
+
+    as_worker()
     import torch
 
     torch.set_num_threads(1)  # one per process: the workers already share the cores
-    m = pickle.loads(blob)
-    conn.send(("ok", None))  # ready
+    try:
+        m = pickle.loads(blob)
+    except Exception as exc:  # said to the parent, in one line, rather than only on stderr
+        conn.send((0, "err", ParticlepredError(f"pair worker: could not load its filter: {type(exc).__name__}: {exc}")))
+        return
+    conn.send((0, "ok", None))  # ready
     while True:
         try:
-            op, args = conn.recv()
+            seq, op, args = conn.recv()
         except (EOFError, OSError):  # the parent is gone
             return
         if op == "close":
-            conn.send(("ok", None))
+            conn.send((seq, "ok", None))
             return
         try:
-            reply = ("ok", _OPS[op](m, *args))
+            reply = (seq, "ok", _OPS[op](m, *args))
         except Exception as exc:  # sent back and raised there, the worker carries on
-            reply = ("err", exc)
+            reply = (seq, "err", exc)
         try:
             conn.send(reply)
         except Exception as exc:  # an exception (or a result) that does not pickle
-            conn.send(("err", ParticlepredError(f"worker: {op} replied with something that cannot be sent back: {exc}")))
+            conn.send((seq, "err", ParticlepredError(f"pair worker: its reply to {op} cannot be sent back: {exc}")))
 
 
 class ParallelMultiPairFilter:
     """A :class:`~particlepred.smc.multipair.MultiPairFilter` whose pairs are spread over worker
-    processes (module docstring): the same verbs, the same results.
+    processes (module docstring): the same verbs (``add_pair``, ``drop_pair``, ``track``,
+    ``update``, ``predict``, ``state_dict``, ``load_state_dict``, pickling), the same results.
+    The pairs' filters and the buffers live in the workers, so there is no ``filters`` or
+    ``buffer`` attribute here; :attr:`owner` says which worker holds a pair.
 
     Parameters
     ----------
@@ -136,6 +165,9 @@ class ParallelMultiPairFilter:
                  **kw):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        if "buffer" in kw:
+            raise ValueError("buffer: every worker holds its own copy of the scene's buffer; restore a "
+                             "checkpoint's with load_state_dict(state, buffer=True)")
         template = MultiPairFilter(predictor, cost_model, routeset, n_particles, seed, batch_features=batch_features,
                                    **kw)
         # a pair's own filter, built and thrown away: its settings are refused here, before
@@ -152,27 +184,31 @@ class ParallelMultiPairFilter:
                                             **kw)
         return cls(m.predictor, m.cost_model, m.routeset, n_particles, seed, workers, batch_features, **kw)
 
-    def _start(self, n_future, blobs, owner):
+    def _start(self, n_future, blobs, owner, status=None, flags=(), timings=None):
         self.n_future, self.owner = n_future, dict(owner)
-        self.status, self.flags, self.timings = {}, deque(maxlen=1000), {}
+        self.status, self.flags, self.timings = dict(status or {}), deque(flags, maxlen=1000), dict(timings or {})
         ctx = multiprocessing.get_context("spawn")
-        self._conns, self._procs, self._lost = [], [], None
-        for blob in blobs:
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_serve, args=(child, blob), daemon=True, name="particlepred-pairs")
-            proc.start()
-            child.close()
-            self._conns.append(parent)
-            self._procs.append(proc)
-        ready = {i: None for i in range(len(blobs))}
-        for i in ready:  # every worker ready, or its start-up error raised here
-            try:
-                status, value = self._conns[i].recv()
-            except (EOFError, OSError):
-                status, value = "err", self._dead(i)
-            if status == "err":
-                self.close()
-                raise value
+        self._conns, self._procs, self._lost, self._seq = [], [], None, 0
+        try:
+            for blob in blobs:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_serve, args=(child, blob), daemon=True, name="particlepred-pairs")
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
+            for i, conn in enumerate(self._conns):  # every worker ready, or its start-up error raised here
+                if not conn.poll(START_TIMEOUT_S):
+                    raise ParticlepredError(f"pair worker {i} did not start within {START_TIMEOUT_S:g} s")
+                try:
+                    _, status_i, value = conn.recv()
+                except (EOFError, OSError):
+                    status_i, value = "err", self._dead(i)
+                if status_i == "err":
+                    raise value
+        except BaseException:
+            self.close(timeout=1.0)
+            raise
 
     @property
     def workers(self):
@@ -192,31 +228,51 @@ class ParallelMultiPairFilter:
                                        "its pairs are lost: close this filter and start a new one")
         return self._lost
 
-    def _ask(self, requests):
+    def _ask(self, requests, in_step=False):
         """Send ``{worker: (op, args)}`` to every listed worker, then gather their replies in
-        that order. The first error is raised once every sent request is answered, so that no
-        reply is left in a pipe to be taken for the next one's; a worker that is gone makes the
-        filter unusable (every later call says so)."""
+        that order; the first error is raised once every reply is in.
+
+        Some states leave the workers out of step with each other, and the filter unusable
+        (every later call says why, in one line): a worker gone; an exchange cut short (a
+        request that cannot be sent, Ctrl-C) while a request that changes a worker's state may
+        have been carried out; and, with ``in_step`` (a verb every worker carries out: a tick),
+        an error in any one worker while the others went on.
+        """
         if not self._conns:
             raise ParticlepredError("this ParallelMultiPairFilter is closed")
         if self._lost is not None:
             raise self._lost
-        sent, error = [], None
-        for i, req in requests.items():
-            try:
-                self._conns[i].send(req)
+        self._seq += 1
+        seq, sent, replies, error = self._seq, [], [], None
+        try:
+            for i, (op, args) in requests.items():
+                try:
+                    self._conns[i].send((seq, op, args))  # pickled whole before anything is written
+                except (BrokenPipeError, OSError):
+                    error = error or self._dead(i)
+                    break
                 sent.append(i)
-            except (BrokenPipeError, OSError):
-                error = error or self._dead(i)
-        replies = []
-        for i in sent:
-            try:
-                status, value = self._conns[i].recv()
-            except (EOFError, OSError):
-                status, value = "err", self._dead(i)
-            replies.append(value)
-            if status == "err" and error is None:
-                error = value
+            else:
+                for i in sent:
+                    while True:
+                        try:
+                            got, status, value = self._conns[i].recv()
+                        except (EOFError, OSError):
+                            got, status, value = seq, "err", self._dead(i)
+                        if got == seq:
+                            break  # else the reply to a call that was cut short: dropped
+                    replies.append(value)
+                    if status == "err" and error is None:
+                        error = value
+                        if in_step:
+                            self._lost = ParticlepredError(
+                                f"pair worker {i} failed in {requests[i][0]} while the others went on "
+                                f"({type(value).__name__}: {value}): close this filter and start a new one")
+        except BaseException as exc:
+            if sent and any(requests[i][0] in _CHANGES for i in sent):
+                self._lost = ParticlepredError(f"a call to the pair workers was cut short ({type(exc).__name__}); "
+                                               "their state is unknown: close this filter and start a new one")
+            raise
         if error is not None:
             raise error
         return replies
@@ -272,7 +328,9 @@ class ParallelMultiPairFilter:
                 check_plan(plan, self.n_future)
             except ValueError as exc:
                 raise ValueError(f"pair {key}: {exc}") from None
-            per[self.owner[key]][key] = plan
+            # as an array (non-finite values kept, for the worker's filter to flag): what is
+            # sent cannot then fail to pickle after another worker has been given its plans
+            per[self.owner[key]][key] = None if plan is None else np.asarray(plan, dtype=np.float64)
         return per
 
     # -- the verbs ------------------------------------------------------------------------
@@ -289,7 +347,7 @@ class ParallelMultiPairFilter:
         per = self._plans(plans)
         z = [z] if hasattr(z, "track_id") else list(z)  # an iterator goes to every worker
         t0 = time.perf_counter()
-        replies = self._all("update", z, per=per)
+        replies = self._ask({i: ("update", (z, per[i])) for i in range(self.workers)}, in_step=True)
         results, status = {}, {}
         for out, st, _, _ in replies:
             results.update(out)
@@ -332,26 +390,34 @@ class ParallelMultiPairFilter:
     def __getstate__(self):
         """Every worker's MultiPairFilter (its pairs and its buffer) and who holds which pair:
         unpickling starts new workers that carry on bit for bit."""
-        return {"n_future": self.n_future, "blobs": self._all("pickle"), "owner": self.owner}
+        return {"n_future": self.n_future, "blobs": self._all("pickle"), "owner": self.owner, "status": self.status,
+                "flags": list(self.flags), "timings": self.timings}
 
     def __setstate__(self, state):
-        self._start(state["n_future"], state["blobs"], state["owner"])
+        self._start(state["n_future"], state["blobs"], state["owner"], state.get("status"), state.get("flags", ()),
+                    state.get("timings"))
 
     # -- the processes --------------------------------------------------------------------
     def close(self, timeout=5.0):
-        """End the workers (their pairs are lost). Idempotent."""
+        """End the workers (their pairs are lost): asked to, then terminated, then killed, all
+        within about ``timeout`` + 2 s. Idempotent."""
         conns, procs = getattr(self, "_conns", []), getattr(self, "_procs", [])
         self._conns, self._procs = [], []
         for c in conns:
             try:
-                c.send(("close", ()))
+                c.send((-1, "close", ()))
             except (BrokenPipeError, OSError):
                 pass
-        for c, p in zip(conns, procs):
-            p.join(timeout)
-            if p.is_alive():
-                p.terminate()
+        deadline = time.monotonic() + timeout
+        for p in procs:
+            p.join(max(deadline - time.monotonic(), 0.0))
+        for stop in ("terminate", "kill"):
+            alive = [p for p in procs if p.is_alive()]
+            for p in alive:
+                getattr(p, stop)()
+            for p in alive:
                 p.join(1.0)
+        for c in conns:
             c.close()
 
     def __enter__(self):
