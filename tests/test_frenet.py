@@ -107,3 +107,38 @@ def test_the_foot_point_is_the_nearest_point_of_the_path(ft_routes):
         _, d2 = path.to_frenet(pts)
         nearest = np.sqrt(((pts[:, None] - dense[None]) ** 2).sum(-1)).min(1)
         np.testing.assert_allclose(np.abs(d2), nearest, atol=0.02)
+
+
+def _loop():
+    """Three quarters of a circle of radius 10 m: a path that comes back near its own start."""
+    t = np.linspace(0.0, 1.5 * np.pi, 400)
+    return ReferencePath.from_polyline(np.column_stack([10 * np.cos(t), 10 * np.sin(t)]), sigma_m=0)
+
+
+def test_along_the_path_a_trajectory_leaving_it_is_not_read_on_another_part():
+    loop = _loop()
+    # straight down from the path's start: after 4 points it is nearer the path's end than its start
+    line = np.column_stack([np.full(8, 10.0), 0.5 - 2.5 * np.arange(1, 9)])
+    s_near, d_near = loop.to_frenet(line)
+    s_along, d_along = loop.to_frenet_along(line, np.array([10.0, 0.5]))
+    assert np.abs(np.diff(s_near)).max() > 20  # the nearest foot point jumps to the far end
+    assert np.allclose(np.diff(s_along), -2.5, atol=0.1) and np.abs(d_along).max() < 1.0  # continuous
+    x, _ = loop.to_cartesian(s_along, d_along)  # and still the same points
+    assert np.abs(x - line).max() < 1e-6
+    assert np.array_equal(s_along[:4], s_near[:4]) and np.array_equal(d_along[:4], d_near[:4])
+
+
+def test_along_the_path_keeps_every_continuous_trajectory_bit_for_bit(ft_routes):
+    rng = np.random.default_rng(0)
+    path = ft_routes.paths[0]
+    s0 = rng.uniform(10.0, path.length - 40.0, 50)
+    steps = np.cumsum(rng.uniform(0.0, 2.5, (50, 6)), 1)
+    xy, _ = path.to_cartesian(s0[:, None] + steps, rng.normal(0.0, 1.0, (50, 6)))
+    start, _ = path.to_cartesian(s0, np.zeros(50))
+    xy[3, 2] = np.nan  # a missing point stays missing, the next is judged from the last one seen
+    s, d = path.to_frenet(xy)
+    sa, da = path.to_frenet_along(xy, start)
+    assert np.array_equal(s, sa, equal_nan=True) and np.array_equal(d, da, equal_nan=True)
+    sb, db = path.to_frenet_along(xy.reshape(5, 10, 6, 2), start.reshape(5, 10, 2),
+                                  sd=(s.reshape(5, 10, 6), d.reshape(5, 10, 6)), start_s=path.to_frenet(start)[0])
+    assert np.array_equal(sb.reshape(50, 6), s, equal_nan=True) and sb.shape == (5, 10, 6)

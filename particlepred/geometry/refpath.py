@@ -9,6 +9,7 @@ path than its radius of curvature.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -205,6 +206,83 @@ class ReferencePath:
         flat = np.ascontiguousarray(xy.reshape(-1, 2))
         s, d = _kernels.to_frenet(self.xy, self.s, self.heading, flat)
         return s.reshape(xy.shape[:-1]), d.reshape(xy.shape[:-1])
+
+    def to_frenet_along(self, xy, start_xy, sd=None, start_s=None):
+        """:meth:`to_frenet` of trajectories, kept continuous along the path.
+
+        A point's nearest foot point can lie on another part of the path than the trajectory's
+        last one, where the path comes back near itself (a route that enters a roundabout and
+        goes round it) and a trajectory leaves it (a constant-acceleration extrapolation
+        running straight off the ring). Its s then jumps by tens of metres between two steps,
+        and anything read in the frame (a residual added to it, a speed) is wrong there. Here
+        each point whose s moves from the previous one's by more than twice the distance
+        between the two points, plus 1 m, is projected again on the part of the path within
+        that reach of the previous s. Every other point keeps :meth:`to_frenet`'s numbers.
+
+        Parameters
+        ----------
+        xy : ndarray (..., T, 2)
+            Trajectories, T points each.
+        start_xy : ndarray (..., 2)
+            The point each trajectory starts from (not in ``xy``), projected with
+            :meth:`to_frenet`.
+        sd : (ndarray, ndarray), optional
+            :meth:`to_frenet` of ``xy`` where the caller has it already.
+        start_s : ndarray (...), optional
+            :meth:`to_frenet`'s s of ``start_xy`` where the caller has it already.
+
+        Returns
+        -------
+        s, d : ndarray (..., T)
+
+        Examples
+        --------
+        >>> t = np.linspace(0.0, 1.5 * np.pi, 400)  # three quarters of a circle of radius 10
+        >>> loop = ReferencePath.from_polyline(np.column_stack([10 * np.cos(t), 10 * np.sin(t)]), sigma_m=0)
+        >>> line = np.column_stack([np.full(8, 10.0), 0.5 - 2.5 * np.arange(1, 9)])  # straight off its start
+        >>> s_near, _ = loop.to_frenet(line)
+        >>> s_along, _ = loop.to_frenet_along(line, np.array([10.0, 0.5]))
+        >>> bool(np.abs(np.diff(s_near)).max() > 20), bool(np.abs(np.diff(s_along)).max() < 3)
+        (True, True)
+        """
+        from particlepred.geometry import _kernels
+
+        xy = np.asarray(xy, dtype=np.float64)
+        start = np.asarray(start_xy, dtype=np.float64)
+        if sd is None:
+            s, d = self.to_frenet(xy)
+        else:  # copies: the mended points are written into them
+            s, d = np.array(sd[0], dtype=np.float64), np.array(sd[1], dtype=np.float64)
+        T = xy.shape[-2]
+        pts, s, d = xy.reshape(-1, T, 2), s.reshape(-1, T), d.reshape(-1, T)
+        start = start.reshape(-1, 2)
+        s_start = self.to_frenet(start)[0] if start_s is None else np.asarray(start_s, dtype=np.float64).reshape(-1)
+        # one pass over every step against the unmended previous point: a trajectory with no
+        # jump and no missing point (nearly all) is done; the others are walked step by step
+        prev_xy = np.concatenate([start[:, None], pts[:, :-1]], 1)
+        prev_s = np.concatenate([s_start[:, None], s[:, :-1]], 1)
+        reach = 2.0 * np.hypot(*(pts - prev_xy).transpose(2, 0, 1)) + 1.0
+        for r in np.flatnonzero((np.abs(s - prev_s) > reach).any(1) | ~np.isfinite(s).all(1)):
+            last_xy, last_s = start[r], s_start[r]
+            for t in range(T):
+                reach_t = 2.0 * math.hypot(*(pts[r, t] - last_xy)) + 1.0
+                if abs(s[r, t] - last_s) > reach_t:  # NaN compares False: kept as NaN
+                    s[r, t], d[r, t] = self._frenet_between(pts[r, t], last_s - reach_t, last_s + reach_t, _kernels)
+                if math.isfinite(s[r, t]):  # after a missing point, the next is judged from the last one seen
+                    last_xy, last_s = pts[r, t], s[r, t]
+        return s.reshape(xy.shape[:-1]), d.reshape(xy.shape[:-1])
+
+    def _frenet_between(self, pt, s_lo, s_hi, _kernels):
+        """(s, d) of one point projected on the vertices between arc lengths ``s_lo`` and ``s_hi``
+        (the end segment extends a range beyond an end)."""
+        lo = max(int(np.searchsorted(self.s, s_lo)) - 2, 0)
+        hi = min(int(np.searchsorted(self.s, s_hi)) + 2, len(self.s))
+        if hi - lo < 2:
+            lo, hi = (0, 2) if lo == 0 else (len(self.s) - 2, len(self.s))
+        out_s, out_d = np.empty((1, 1)), np.empty((1, 1))
+        _kernels._frenet_into(self.xy, self.s, self.heading, np.array([lo]), np.array([hi]),
+                              np.ascontiguousarray(pt[None]), out_s, out_d)
+        return out_s[0, 0], out_d[0, 0]
 
     def to_cartesian(self, s, d=None):
         """Frenet (s, d), any shape (...) -> Cartesian xy (..., 2) and path heading (...)."""

@@ -254,13 +254,15 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         for r in np.unique(rts[:, j]):
             m = rts[:, j] == r
             path = routeset.paths[r]
-            s, d = path.to_frenet(prior[m])
-            prior_sd[m, j] = np.stack([s - s0[m, j, None], d], -1)
+            # along the path from the vehicle's position: an extrapolation that leaves the ring
+            # must not be read on another part of the route (ReferencePath.to_frenet_along)
             sn, dn = path.to_frenet(now[m])
+            s, d = path.to_frenet_along(prior[m], now[m], start_s=sn)
+            prior_sd[m, j] = np.stack([s - s0[m, j, None], d], -1)
             s_now[m], d_now[m] = sn - s0[m, j], dn
             curv[m] = path.curvature_at(sn[:, None] + np.array(CURV_AHEAD_M))
             if target is not None:
-                gs, gd = path.to_frenet(xy[m, H : H + F])
+                gs, gd = path.to_frenet_along(xy[m, H : H + F], now[m], start_s=sn)
                 target[m, j] = np.stack([gs - s0[m, j, None], gd], -1) - prior_sd[m, j]
         s_rel[:, j] = s_now
         hist_local = _rot(xy[:, : H - 1] - now[:, None], psi0[:, None])

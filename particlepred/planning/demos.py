@@ -126,8 +126,9 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
         tan, nor = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
         vel, acc = x[k, [1, 4]], x[k, [2, 5]]
         v0 = float(vel @ tan / max(1.0 - kap * d0, 0.2))
-        if ext is not None:
-            s_nom, d_nom = s_all[1 + H :], d_all[1 + H :]
+        if ext is not None:  # along the path from the state: never read on another part of the route
+            s_nom, d_nom = path.to_frenet_along(ext[k], x[k, [0, 3]], sd=(s_all[1 + H :], d_all[1 + H :]),
+                                                start_s=s_all[:1])
         else:
             s_nom = s0 + v0 * t + 0.5 * float(acc @ tan) * t**2
             d_nom = d0 + float(vel @ nor) * t
@@ -144,6 +145,6 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
                         pred_offsets=a["pred_dims"][w, 0] / 3.0 * OFFSETS, ego_circles=circles)
         probs.append(p)
         if demos and a["pred_xy"].shape[1] >= H + F:
-            fs, fd = path.to_frenet(a["pred_xy"][w, H : H + F])
+            fs, fd = path.to_frenet_along(a["pred_xy"][w, H : H + F], a["pred_xy"][w, H - 1])
             out[k] = controls_from_states(p, fs, fd)
     return probs, out
