@@ -142,3 +142,38 @@ def test_along_the_path_keeps_every_continuous_trajectory_bit_for_bit(ft_routes)
     sb, db = path.to_frenet_along(xy.reshape(5, 10, 6, 2), start.reshape(5, 10, 2),
                                   sd=(s.reshape(5, 10, 6), d.reshape(5, 10, 6)), start_s=path.to_frenet(start)[0])
     assert np.array_equal(sb.reshape(50, 6), s, equal_nan=True) and sb.shape == (5, 10, 6)
+
+
+def test_along_the_path_every_reading_goes_back_to_its_point(ft_routes):
+    """Lines leaving every FT route at an angle, at any speed: where the nearest foot point is
+    replaced, the new one still reads back to the point (on the inside of a tight curve a step
+    can move s by 3x its length, and no foot point near the last one may exist)."""
+    rng = np.random.default_rng(1)
+    n_mended = 0
+    for path in ft_routes.paths:
+        s0 = rng.uniform(0.0, path.length, 40)
+        start, head = path.to_cartesian(s0, rng.normal(0.0, 1.5, 40))
+        ang = head + rng.uniform(-0.6, 0.6, 40)
+        step = rng.uniform(0.0, 2.5, 40)[:, None] * np.arange(1, 9)
+        xy = start[:, None] + step[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)[:, None]
+        s_near, d_near = path.to_frenet(xy)
+        s, d = path.to_frenet_along(xy, start)
+        back, _ = path.to_cartesian(s, d)
+        changed = (s != s_near) | (d != d_near)
+        n_mended += int(changed.sum())
+        assert np.abs(back - xy)[changed].max(initial=0.0) < 1e-6
+    assert n_mended > 0  # the lines did leave the routes where they pass near themselves
+
+
+def test_along_the_path_an_ambiguous_start_or_a_missing_one_changes_nothing():
+    loop = _loop()
+    line = np.column_stack([np.full(8, 10.0), 0.5 - 2.5 * np.arange(1, 9)])
+    s_near, d_near = loop.to_frenet(line[4:])  # from the far end on: continuous among itself
+    # its start read on the path's start (40 m away along it): the start is the odd one out
+    s, d = loop.to_frenet_along(line[4:], np.array([10.0, 0.5]))
+    assert np.array_equal(s, s_near) and np.array_equal(d, d_near)
+    # no start: the first point stands, and the rest is judged from it
+    s, d = loop.to_frenet_along(line, np.array([np.nan, np.nan]))
+    assert np.array_equal(s, loop.to_frenet_along(line, np.array([10.0, 0.5]))[0])
+    s, d = loop.to_frenet_along(np.full((3, 2), np.nan), np.array([10.0, 0.5]))
+    assert np.isnan(s).all() and np.isnan(d).all()

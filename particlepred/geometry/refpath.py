@@ -114,6 +114,9 @@ def limit_curvature(xy, kappa_max=KAPPA_MAX, ds=DS, max_iter=60):
     return xy
 
 
+ROUND_TRIP_TOL_M = 1e-6  # a foot point reads back to its point within this (the kernels' own: 1e-9 m)
+
+
 @dataclass(frozen=True, eq=False)
 class ReferencePath:
     """A smooth path with exact arc length, continuous heading and curvature.
@@ -217,7 +220,10 @@ class ReferencePath:
         and anything read in the frame (a residual added to it, a speed) is wrong there. Here
         each point whose s moves from the previous one's by more than twice the distance
         between the two points, plus 1 m, is projected again on the part of the path within
-        that reach of the previous s. Every other point keeps :meth:`to_frenet`'s numbers.
+        that reach of the previous s, where a foot point there reads back to the point. Every
+        other point keeps :meth:`to_frenet`'s numbers, and so does a trajectory that jumps at
+        its first point only (the start is then what is ambiguous: a route crossing itself
+        where the vehicle stands).
 
         Parameters
         ----------
@@ -262,27 +268,37 @@ class ReferencePath:
         prev_xy = np.concatenate([start[:, None], pts[:, :-1]], 1)
         prev_s = np.concatenate([s_start[:, None], s[:, :-1]], 1)
         reach = 2.0 * np.hypot(*(pts - prev_xy).transpose(2, 0, 1)) + 1.0
-        for r in np.flatnonzero((np.abs(s - prev_s) > reach).any(1) | ~np.isfinite(s).all(1)):
+        jump = np.abs(s - prev_s) > reach
+        whole = np.isfinite(s).all(1)
+        # a jump at the first point only, the rest continuous from it: the start is what is
+        # ambiguous (a route crossing itself where the vehicle stands), not the trajectory
+        walk = (jump.any(1) | ~whole) & ~(jump[:, 0] & ~jump[:, 1:].any(1) & whole)
+        for r in np.flatnonzero(walk):
             last_xy, last_s = start[r], s_start[r]
             for t in range(T):
-                reach_t = 2.0 * math.hypot(*(pts[r, t] - last_xy)) + 1.0
+                reach_t = 2.0 * float(np.hypot(*(pts[r, t] - last_xy))) + 1.0
                 if abs(s[r, t] - last_s) > reach_t:  # NaN compares False: kept as NaN
-                    s[r, t], d[r, t] = self._frenet_between(pts[r, t], last_s - reach_t, last_s + reach_t, _kernels)
+                    near = self._foot_between(pts[r, t], last_s - reach_t, last_s + reach_t, _kernels)
+                    if near is not None:  # else no foot point there: the nearest one stands
+                        s[r, t], d[r, t] = near
                 if math.isfinite(s[r, t]):  # after a missing point, the next is judged from the last one seen
                     last_xy, last_s = pts[r, t], s[r, t]
         return s.reshape(xy.shape[:-1]), d.reshape(xy.shape[:-1])
 
-    def _frenet_between(self, pt, s_lo, s_hi, _kernels):
-        """(s, d) of one point projected on the vertices between arc lengths ``s_lo`` and ``s_hi``
-        (the end segment extends a range beyond an end)."""
+    def _foot_between(self, pt, s_lo, s_hi, _kernels):
+        """(s, d) of one point's foot point on the vertices between arc lengths ``s_lo`` and
+        ``s_hi``, or None where that stretch holds none (the kernel, seeing the stretch as a
+        whole path, would extend its ends: kept only where the stretch ends the path too, so
+        that the reading goes back to the point)."""
         lo = max(int(np.searchsorted(self.s, s_lo)) - 2, 0)
         hi = min(int(np.searchsorted(self.s, s_hi)) + 2, len(self.s))
-        if hi - lo < 2:
-            lo, hi = (0, 2) if lo == 0 else (len(self.s) - 2, len(self.s))
         out_s, out_d = np.empty((1, 1)), np.empty((1, 1))
         _kernels._frenet_into(self.xy, self.s, self.heading, np.array([lo]), np.array([hi]),
                               np.ascontiguousarray(pt[None]), out_s, out_d)
-        return out_s[0, 0], out_d[0, 0]
+        back, _ = self.to_cartesian(out_s[0], out_d[0])
+        if not float(np.hypot(*(back[0] - pt))) <= ROUND_TRIP_TOL_M:
+            return None
+        return float(out_s[0, 0]), float(out_d[0, 0])
 
     def to_cartesian(self, s, d=None):
         """Frenet (s, d), any shape (...) -> Cartesian xy (..., 2) and path heading (...)."""

@@ -619,10 +619,11 @@ class PredictionFilter:
         r_used[idx] = True
         r_used[:n_k] = False
         r_used = np.flatnonzero(r_used & np.isnan(cand_sd[:, 0, 0]))
-        if len(r_used):
-            cand_sd[r_used] = np.stack(rat.path.to_frenet(cand_xy[r_used]), -1)
-        cand_sd[..., 0] -= s0
         now = one.arrays["pred_xy"][0, H - 1]
+        if len(r_used):  # along the frame's path from the pred's position (ReferencePath.to_frenet_along)
+            start = np.broadcast_to(now, (len(r_used), 2))
+            cand_sd[r_used] = np.stack(rat.path.to_frenet_along(cand_xy[r_used], start), -1)
+        cand_sd[..., 0] -= s0
         full = np.concatenate([np.broadcast_to(now, (len(cand_xy), 1, 2)), cand_xy], 1)
         efull = np.concatenate([one.arrays["ego_xy"][0, H - 1][None], lrn.plan], 0)
         hp = path_heading(full, np.full(len(cand_xy), one.arrays["pred_psi"][0, H - 1]))
