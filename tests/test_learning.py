@@ -1,5 +1,6 @@
 """The CVAE: shapes, seeding, a short training run on data/, model files and their errors."""
 
+import dataclasses
 import json
 import shutil
 
@@ -107,6 +108,14 @@ def test_corrupt_or_mismatched_model_files(tiny, tmp_path):
     cfg["cvae"]["hidden"] = 64  # a config from another model
     (folder / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(DataError, match="do not match"):
+        CVAEPredictor.load(folder)
+    pred.save(folder)
+    hand_made(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["frame_failures_dropped"]["train"] >= 0  # the training record says how many went
+    cfg["frame_failures_dropped"] = {"train": -1}
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match="frame_failures_dropped"):
         CVAEPredictor.load(folder)
     (folder / "config.json").write_text("{ truncated")
     with pytest.raises(DataError, match="config.json"):
@@ -496,3 +505,31 @@ def test_the_velocity_inputs_do_not_depend_on_the_reported_heading_of_a_moving_v
     np.testing.assert_allclose(a[moving, -1, 1], 0.0, atol=1e-12)  # the last velocity is the x axis
     assert np.all(np.abs(a[~moving] - b[~moving]).max(axis=(1, 2)) > 0)
     np.testing.assert_allclose(np.hypot(*a.transpose(2, 0, 1)), np.hypot(*v.transpose(2, 0, 1)))  # a rotation
+
+
+def _batch(targets, levels):
+    from particlepred.learning.features import Batch
+
+    W = len(targets)
+    return Batch(np.zeros((W, 3)), np.zeros((W, 1, 10)), np.zeros((W, 1), bool), np.zeros_like(targets), targets,
+                 np.zeros((W, 2), np.int64), np.zeros((W, 2)), None, np.zeros((W, 2)), levels)
+
+
+def test_a_frame_failure_is_dropped_before_it_sets_a_level_s_scale():
+    """One residual of -96.9 m among thousands of decimetres made a noise level's scale 21x its
+    neighbours' in the stop-22 defaults; it is dropped, and nothing else is."""
+    from particlepred.learning.train import frame_failures_dropped
+
+    rng = np.random.default_rng(0)
+    levels = np.repeat(np.arange(3), 1000)[:, None].repeat(2, 1)
+    target = rng.normal(0.0, 0.1 * (1 + levels[:, :1, None, None]), (3000, 2, 5, 2))
+    target[1500, 1, 0, 0] = -96.9  # the ego of one level-1 window read on another branch of its route
+    b, n = frame_failures_dropped(_batch(target, levels))
+    assert n == 1 and len(b.x) == 2999 and not (b.target == -96.9).any()
+    m = b.levels[:, 1] == 1
+    assert abs(b.target[m, 1, 0, 0].std() - 0.2) < 0.02  # the level's scale is its drivers' again
+    # validation is judged by the training scales; a batch without targets is left as it is
+    va, n_va = frame_failures_dropped(_batch(target[:10] * 50.0, levels[:10]), like=b)
+    assert n_va == 10 and len(va.x) == 0
+    same, n0 = frame_failures_dropped(dataclasses.replace(_batch(target, levels), target=None))
+    assert n0 == 0 and len(same.x) == 3000

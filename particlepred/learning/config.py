@@ -63,7 +63,7 @@ def _checked_noise_prior(obj, where, step=STEP_S):
 # every top-level field a config may hold: the architecture, the priors and the training record
 CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "horizon_s", "n_train_windows",
                          "n_val_windows", "exclude_entrance", "tracker_noise_m", "prior_max_curvature", "hist_velocity",
-                         *META_TYPES})
+                         "frame_failures_dropped", *META_TYPES})
 
 
 def check_meta_keys(meta, where):
@@ -96,6 +96,10 @@ def _checked_meta(cfg, n_future, cpath, step=STEP_S):
         raise DataError(f"{cpath}: tracker_noise_m must be a number in [0, 100], got {cfg['tracker_noise_m']!r}")
     if "hist_velocity" in cfg and not isinstance(cfg["hist_velocity"], bool):
         raise DataError(f"{cpath}: hist_velocity must be true or false, got {cfg['hist_velocity']!r}")
+    ff = cfg.get("frame_failures_dropped")
+    if ff is not None and not (isinstance(ff, dict) and set(ff) <= {"train", "val"}
+                               and all(is_int(v, 0, 10**9) for v in ff.values())):
+        raise DataError(f"{cpath}: frame_failures_dropped must be {{\"train\": n, \"val\": n}} (counts), got {ff!r}")
     k = cfg.get("prior_max_curvature")
     if k is not None and not (is_number(k, 0.0, 10.0) and k > 0):
         raise DataError(f"{cpath}: prior_max_curvature must be a curvature in (0, 10] 1/m or null, got {k!r}")

@@ -23,7 +23,7 @@ vehicles' relative states (a separate set input).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -66,6 +66,11 @@ class Batch:
     route_probs: np.ndarray | None = None
     s_now: np.ndarray | None = None
     levels: np.ndarray | None = None
+
+    def take(self, idx):
+        """The windows ``idx`` (an index array), every per-window array indexed (copies)."""
+        return Batch(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[idx]
+                        for f in fields(self)})
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,55 @@ def _noise_prior(scenes, n_future, fallback):
     return NoisePrior(levels, tuple(kfs))
 
 
+FRAME_FAILURE_SCALES = 30.0  # a residual this many robust scales from its median is a frame failure
+
+
+def _robust_scale(r, groups):
+    """1.4826 × the median absolute deviation of residuals ``r`` (W, F, 2) within each group
+    (W,) -> (W, F, 2), each window given its group's scale: what a Gaussian's std would be,
+    unmoved by a few gross outliers."""
+    out = np.zeros_like(r)
+    for g in np.unique(groups):
+        m = groups == g
+        med = np.median(r[m], 0)
+        out[m] = 1.4826 * np.median(np.abs(r[m] - med), 0) + 1e-3
+    return out
+
+
+def frame_failures_dropped(batch, like=None):
+    """``batch`` without its windows whose training target is a frame failure, and how many went.
+
+    A target is the recorded future's residual on the prior in the frame of a route. Where the
+    route posterior's frame route crosses itself, or the vehicle is read on another branch of
+    it, that residual can be tens of metres at 0.2 s (one training window of the 1 s default:
+    −96.9 m, among 4,485 of its noise level within ±0.6 m). One such window set its level's
+    residual scale (a std) 21× its neighbours'. Every prediction at that level then decoded its
+    samples that much too wide: the stop-22 default, behind a 12 cm tracker, missed the ego by
+    more than 1 m at 0.2 s in 203 validation windows. A window is dropped when any residual lies
+    more than :data:`FRAME_FAILURE_SCALES` robust scales (:func:`_robust_scale`, per role, noise
+    level, step and axis) from its median. The scales are this batch's own, or ``like``'s, the
+    training batch's, for a validation batch. Nothing is dropped from a batch without targets.
+    """
+    if batch.target is None:
+        return batch, 0
+    ref = batch if like is None else like
+    bad = np.zeros(len(batch.x), bool)
+    for j in range(batch.target.shape[1]):
+        g_ref = np.zeros(len(ref.x), int) if ref.levels is None else ref.levels[:, j]
+        g = np.zeros(len(batch.x), int) if batch.levels is None else batch.levels[:, j]
+        r_ref = ref.target[:, j]
+        scale = _robust_scale(r_ref, g_ref)
+        for lv in np.unique(g):
+            m, mr = g == lv, g_ref == lv
+            if not mr.any():
+                continue
+            med, sc = np.median(r_ref[mr], 0), scale[mr][0]
+            bad[m] |= (np.abs(batch.target[m, j] - med) > FRAME_FAILURE_SCALES * sc).any((1, 2))
+    if not bad.any():
+        return batch, 0
+    return batch.take(np.flatnonzero(~bad)), int(bad.sum())
+
+
 def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progress=True, max_seconds=None):
     """Fit a CVAE on ``train_scenes``, stopping early on ``val_scenes`` (other recordings).
 
@@ -105,6 +154,8 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     hv = bool(config.hist_velocity)
     tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max, hist_velocity=hv)
     va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max, hist_velocity=hv)
+    tr, dropped = frame_failures_dropped(tr)
+    va, dropped_va = frame_failures_dropped(va, like=tr)
     x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6
     if noise is None:
         y_std = tr.target.std(0) + 1e-3
@@ -116,6 +167,7 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
                           beta=config.beta, dropout=config.dropout, use_surr=config.use_surr)
     model = CVAE(cvae_cfg)
     extra = {} if noise is None else {"noise_prior": noise.as_dict()}
+    extra["frame_failures_dropped"] = {"train": dropped, "val": dropped_va}
     if k_max is not None:
         extra["prior_max_curvature"] = float(k_max)
     if hv:
