@@ -251,8 +251,6 @@ class ReferencePath:
         >>> bool(np.abs(np.diff(s_near)).max() > 20), bool(np.abs(np.diff(s_along)).max() < 3)
         (True, True)
         """
-        from particlepred.geometry import _kernels
-
         xy = np.asarray(xy, dtype=np.float64)
         start = np.asarray(start_xy, dtype=np.float64)
         if sd is None:
@@ -278,18 +276,20 @@ class ReferencePath:
             for t in range(T):
                 reach_t = 2.0 * float(np.hypot(*(pts[r, t] - last_xy))) + 1.0
                 if abs(s[r, t] - last_s) > reach_t:  # NaN compares False: kept as NaN
-                    near = self._foot_between(pts[r, t], last_s - reach_t, last_s + reach_t, _kernels)
+                    near = self._foot_between(pts[r, t], last_s - reach_t, last_s + reach_t)
                     if near is not None:  # else no foot point there: the nearest one stands
                         s[r, t], d[r, t] = near
                 if math.isfinite(s[r, t]):  # after a missing point, the next is judged from the last one seen
                     last_xy, last_s = pts[r, t], s[r, t]
         return s.reshape(xy.shape[:-1]), d.reshape(xy.shape[:-1])
 
-    def _foot_between(self, pt, s_lo, s_hi, _kernels):
+    def _foot_between(self, pt, s_lo, s_hi):
         """(s, d) of one point's foot point on the vertices between arc lengths ``s_lo`` and
         ``s_hi``, or None where that stretch holds none (the kernel, seeing the stretch as a
         whole path, would extend its ends: kept only where the stretch ends the path too, so
         that the reading goes back to the point)."""
+        from particlepred.geometry import _kernels
+
         lo = max(int(np.searchsorted(self.s, s_lo)) - 2, 0)
         hi = min(int(np.searchsorted(self.s, s_hi)) + 2, len(self.s))
         out_s, out_d = np.empty((1, 1)), np.empty((1, 1))

@@ -87,18 +87,6 @@ def _noise_prior(scenes, n_future, fallback):
 FRAME_FAILURE_SCALES = 30.0  # a residual this many robust scales from its median is a frame failure
 
 
-def _robust_scale(r, groups):
-    """1.4826 × the median absolute deviation of residuals ``r`` (W, F, 2) within each group
-    (W,) -> (W, F, 2), each window given its group's scale: what a Gaussian's std would be,
-    unmoved by a few gross outliers."""
-    out = np.zeros_like(r)
-    for g in np.unique(groups):
-        m = groups == g
-        med = np.median(r[m], 0)
-        out[m] = 1.4826 * np.median(np.abs(r[m] - med), 0) + 1e-3
-    return out
-
-
 def frame_failures_dropped(batch, like=None):
     """``batch`` without its windows whose training target is a frame failure, and how many went.
 
@@ -109,8 +97,9 @@ def frame_failures_dropped(batch, like=None):
     residual scale (a std) 21× its neighbours'. Every prediction at that level then decoded its
     samples that much too wide: the stop-22 default, behind a 12 cm tracker, missed the ego by
     more than 1 m at 0.2 s in 203 validation windows. A window is dropped when any residual lies
-    more than :data:`FRAME_FAILURE_SCALES` robust scales (:func:`_robust_scale`, per role, noise
-    level, step and axis) from its median. The scales are this batch's own, or ``like``'s, the
+    more than :data:`FRAME_FAILURE_SCALES` robust scales (1.4826 × the median absolute deviation,
+    what a Gaussian's std would be, unmoved by a few gross outliers; per role, noise level, step
+    and axis) from its median. The scales are this batch's own, or ``like``'s, the
     training batch's, for a validation batch. Nothing is dropped from a batch without targets.
     """
     if batch.target is None:
@@ -120,13 +109,12 @@ def frame_failures_dropped(batch, like=None):
     for j in range(batch.target.shape[1]):
         g_ref = np.zeros(len(ref.x), int) if ref.levels is None else ref.levels[:, j]
         g = np.zeros(len(batch.x), int) if batch.levels is None else batch.levels[:, j]
-        r_ref = ref.target[:, j]
-        scale = _robust_scale(r_ref, g_ref)
         for lv in np.unique(g):
-            m, mr = g == lv, g_ref == lv
-            if not mr.any():
+            m, r_ref = g == lv, ref.target[g_ref == lv, j]
+            if not len(r_ref):
                 continue
-            med, sc = np.median(r_ref[mr], 0), scale[mr][0]
+            med = np.median(r_ref, 0)
+            sc = 1.4826 * np.median(np.abs(r_ref - med), 0) + 1e-3
             bad[m] |= (np.abs(batch.target[m, j] - med) > FRAME_FAILURE_SCALES * sc).any((1, 2))
     if not bad.any():
         return batch, 0

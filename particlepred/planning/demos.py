@@ -145,6 +145,7 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
                         pred_offsets=a["pred_dims"][w, 0] / 3.0 * OFFSETS, ego_circles=circles)
         probs.append(p)
         if demos and a["pred_xy"].shape[1] >= H + F:
-            fs, fd = path.to_frenet_along(a["pred_xy"][w, H : H + F], a["pred_xy"][w, H - 1])
+            # along the path from the last history point, whose s is the history's last
+            fs, fd = path.to_frenet_along(a["pred_xy"][w, H : H + F], hist[k][-1], start_s=s_all[H : H + 1])
             out[k] = controls_from_states(p, fs, fd)
     return probs, out

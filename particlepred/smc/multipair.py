@@ -58,6 +58,7 @@ import torch
 from particlepred.errors import DataError
 from particlepred.scenes.dataset import SceneSet
 from particlepred.smc.filter import PredictionFilter
+from particlepred.smc.model import check_plan
 from particlepred.smc.status import Flag, UpdateReason
 from particlepred.smc.stream import ObservationBuffer, track_key
 
@@ -114,6 +115,22 @@ def state_pair(state):
     if not (isinstance(pair, list) and len(pair) == 2):
         raise DataError("state_dict: names no pair (a MultiPairFilter restores one pair's state)")
     return _pair_key(pair)
+
+
+def checked_plans(plans, tracked, n_future):
+    """``plans`` (a dict pair -> (F, 2) plan or None) keyed by pair, every one checked before
+    anything changes: a pair not in ``tracked`` or a misshapen plan raises a ValueError naming
+    the pair (a non-finite plan passes: the pair's filter flags it)."""
+    plans = {} if plans is None else {_pair_key(p): v for p, v in dict(plans).items()}
+    unknown = [p for p in plans if p not in tracked]
+    if unknown:
+        raise ValueError(f"a plan for pair {unknown[0]}, which is not tracked")
+    for key, plan in plans.items():
+        try:
+            check_plan(plan, n_future)
+        except ValueError as exc:
+            raise ValueError(f"pair {key}: {exc}") from None
+    return plans
 
 
 def retrack(filt, tracked, pairs):
@@ -283,17 +300,14 @@ class MultiPairFilter:
         return retrack(self, self.filters, pairs)
 
     def _plans(self, plans):
-        """``plans`` (a dict pair -> (F, 2) plan or None) checked before anything changes."""
-        plans = {} if plans is None else {_pair_key(p): v for p, v in dict(plans).items()}
-        unknown = [p for p in plans if p not in self.filters]
-        if unknown:
-            raise ValueError(f"a plan for pair {unknown[0]}, which is not tracked")
-        for key, plan in plans.items():
-            try:
-                self.filters[key].model.check_plan(plan)
-            except ValueError as exc:
-                raise ValueError(f"pair {key}: {exc}") from None
-        return plans
+        """:func:`checked_plans` of this filter's pairs."""
+        return checked_plans(plans, self.filters, self.predictor.n_future)
+
+    def _share_buffer(self, buf):
+        """Make ``buf`` the scene's buffer, the one every pair reads."""
+        self.buffer = buf
+        for f in self.filters.values():
+            f.buffer = buf
 
     # -- the verbs ----------------------------------------------------------------------------
     def update(self, z, plans=None):
@@ -442,7 +456,5 @@ class MultiPairFilter:
         apply_state(f, new)
         self.filters[key] = f
         if buffer:
-            self.buffer = f.buffer = SceneBuffer.of(f.buffer)
-            for g in self.filters.values():
-                g.buffer = self.buffer
+            self._share_buffer(SceneBuffer.of(f.buffer))
         return self

@@ -65,14 +65,7 @@ import numpy as np
 
 from particlepred.errors import ParticlepredError
 from particlepred.smc.filter import PredictionFilter
-from particlepred.smc.model import check_plan
-from particlepred.smc.multipair import MultiPairFilter, _pair_key, retrack, state_pair
-
-
-def _set_buffer(m, buf):
-    m.buffer = buf
-    for f in m.filters.values():
-        f.buffer = buf
+from particlepred.smc.multipair import MultiPairFilter, _pair_key, checked_plans, retrack, state_pair
 
 
 def _update(m, z, plans):
@@ -92,7 +85,7 @@ _OPS = {
     "state_dict": lambda m, key: m.state_dict(key),
     "load_state_dict": lambda m, state, buffer: m.load_state_dict(state, buffer) and None,
     "buffer": lambda m: m.buffer,
-    "set_buffer": _set_buffer,
+    "set_buffer": lambda m, buf: m._share_buffer(buf),
     "pickle": lambda m: pickle.dumps(m),
 }
 
@@ -319,15 +312,8 @@ class ParallelMultiPairFilter:
 
     def _plans(self, plans):
         """Per worker, the plans of its pairs, every one checked before anything changes."""
-        plans = {} if plans is None else {_pair_key(p): v for p, v in dict(plans).items()}
         per = [{} for _ in range(self.workers)]
-        for key, plan in plans.items():
-            if key not in self.owner:
-                raise ValueError(f"a plan for pair {key}, which is not tracked")
-            try:
-                check_plan(plan, self.n_future)
-            except ValueError as exc:
-                raise ValueError(f"pair {key}: {exc}") from None
+        for key, plan in checked_plans(plans, self.owner, self.n_future).items():
             # as an array (non-finite values kept, for the worker's filter to flag): what is
             # sent cannot then fail to pickle after another worker has been given its plans
             per[self.owner[key]][key] = None if plan is None else np.asarray(plan, dtype=np.float64)
