@@ -376,13 +376,14 @@ def test_the_prior_turn_bound_round_trips_and_bounds_only_the_prior(tiny, tmp_pa
     assert n_moved > 0  # the recording holds states the bound binds
 
 
-def test_the_shipped_defaults_bound_their_prior_turn_and_the_references_do_not():
-    from particlepred.kinematics import MAX_CURVATURE
-
+def test_the_shipped_defaults_decode_on_a_linear_prior_and_the_references_on_the_plain_kf():
     for name in ("cvae-ft-1s", "cvae-ft-3s"):
-        assert json.loads((models_dir() / name / "config.json").read_text())["prior_max_curvature"] == MAX_CURVATURE
+        cfg = json.loads((models_dir() / name / "config.json").read_text())
+        assert "linear_prior" in cfg and "prior_max_curvature" not in cfg
+        assert CVAEPredictor.load(models_dir() / name).linear_prior is not None
     for name in ("cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
-        assert "prior_max_curvature" not in json.loads((models_dir() / name / "config.json").read_text())
+        cfg = json.loads((models_dir() / name / "config.json").read_text())
+        assert "prior_max_curvature" not in cfg and "linear_prior" not in cfg
 
 
 def test_a_bounded_model_keeps_the_plain_kf_ca_baseline_and_its_null_uses_its_prior(tiny, tmp_path, embedded, ft_routes):

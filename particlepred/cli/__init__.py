@@ -67,6 +67,9 @@ def build_parser():
                         "in training and in the saved model (default: the plain KF-CA prior)")
     p.add_argument("--hist-velocity", action="store_true",
                    help="also give the model each vehicle's reported velocity at every history point")
+    p.add_argument("--linear-prior", action="store_true",
+                   help="decode on a least-squares map of the history's positions and velocities, fitted per role and "
+                        "tracker level on the training windows, instead of the KF prior")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

@@ -31,6 +31,8 @@ def cmd_train(args):
         raise ParticlepredError("no training recordings left after the validation split")
     if args.copies > 1 and not args.tracker_noise:
         raise ParticlepredError("--copies repeats the clean and the tracked windows: add --tracker-noise")
+    if args.linear_prior and args.prior_max_curvature is not None:
+        raise ParticlepredError("--prior-max-curvature bounds the KF prior's state; --linear-prior has none: choose one")
     if args.noise_aware and not args.tracker_noise:
         raise ParticlepredError("--noise-aware needs tracked windows to tune on: add --tracker-noise")
     n_future = int(round(args.horizon / 0.2))
@@ -53,7 +55,7 @@ def cmd_train(args):
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
                       noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature,
-                      hist_velocity=args.hist_velocity)
+                      hist_velocity=args.hist_velocity, linear_prior=args.linear_prior)
     pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
     pred.meta.update(
         scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or

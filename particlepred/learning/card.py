@@ -74,7 +74,9 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         f"# {name or os.path.basename(os.path.normpath(folder))} — model card",
         "",
         f"CVAE over the joint (pred, ego) future, {meta.get('horizon_s', c.n_future * 0.2):g} s at 5 Hz from 1 s of history,"
-        " decoding Frenet residuals on filterpy's constant-acceleration KF (`particlepred/learning/`).",
+        + (" decoding Frenet residuals on a linear map of the history fitted in training (`particlepred/learning/`)."
+         if predictor.linear_prior is not None else
+         " decoding Frenet residuals on filterpy's constant-acceleration KF (`particlepred/learning/`)."),
         "",
         "## Data and split",
         "",
@@ -91,12 +93,19 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         "",
         f"- config: `{json.dumps(c.as_dict())}`",
         *([f"- KF prior (pred, ego): `{json.dumps([k.__dict__ for k in predictor.kf])}` (tuned on the training windows)"]
-          if predictor.noise_prior is None else []),
+          if predictor.noise_prior is None and predictor.linear_prior is None else []),
         *([f"- noise-aware prior: one KF per reported position std "
            f"({', '.join(f'{v:.3f}' for v in predictor.noise_prior.pos_std)} m), each tuned on the training windows "
            f"of its level (pred: {', '.join(f'q {k.q:g} r {k.r:g}' for k in predictor.noise_prior.kf[0])}); "
            "the std is an input, and the residuals are normalised per level (`NoisePrior` in "
-           "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None else []),
+           "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None and predictor.linear_prior is None
+          else []),
+        *(["- learned linear prior: a least-squares map from each history's positions and reported velocities (in the frame of "
+           "its last velocity) to its future, fitted on the training windows per role"
+           + (f" and per reported position std ({', '.join(f'{v:.3f}' for v in predictor.noise_prior.pos_std)} m); "
+              "the std is an input, and the residuals are normalised per level" if predictor.noise_prior is not None
+              else "")
+           + " (`LinearPrior` in `particlepred/learning/linear_prior.py`)"] if predictor.linear_prior is not None else []),
         *_turn_bound_lines(predictor),
         *(["- inputs also hold each vehicle's reported velocity at every history point, in the frame of its "
            "last velocity (`hist_velocity`, `velocity_history` in `particlepred/learning/features.py`)"]

@@ -63,7 +63,24 @@ def _checked_noise_prior(obj, where, step=STEP_S):
 # every top-level field a config may hold: the architecture, the priors and the training record
 CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "horizon_s", "n_train_windows",
                          "n_val_windows", "exclude_entrance", "tracker_noise_m", "prior_max_curvature", "hist_velocity",
-                         "frame_failures_dropped", *META_TYPES})
+                         "frame_failures_dropped", "linear_prior", *META_TYPES})
+
+
+def _checked_linear_prior(obj, where, n_levels, n_future, n_hist):
+    """The ``linear_prior`` of a model: finite weights of shape (2 roles, levels, design, 2 F)."""
+    from particlepred.learning.linear_prior import n_design
+
+    if not (isinstance(obj, dict) and set(obj) == {"weights"}):
+        raise DataError(f"{where}: expected an object with the one field 'weights'")
+    want = (2, n_levels or 1, n_design(n_hist), 2 * n_future)
+    try:
+        w = np.asarray(obj["weights"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: weights must be a nested list of numbers of shape {want}") from None
+    if w.shape != want:
+        raise DataError(f"{where}: weights must have shape {want} (roles, levels, design, 2 x steps), got {w.shape}")
+    if not np.isfinite(w).all():
+        raise DataError(f"{where}: weights must be finite")
 
 
 def check_meta_keys(meta, where):
@@ -130,6 +147,12 @@ def read_config(cpath):
         n_levels = _checked_noise_prior(cfg["noise_prior"], f"{cpath}: noise_prior", step) \
             if cfg.get("noise_prior") is not None else None
         _checked_meta(cfg, cvae["n_future"], cpath, step)
+        if cfg.get("linear_prior") is not None:
+            from particlepred.learning.features import N_HIST
+
+            _checked_linear_prior(cfg["linear_prior"], f"{cpath}: linear_prior", n_levels, cvae["n_future"], N_HIST)
+            if cfg.get("prior_max_curvature") is not None:
+                raise DataError(f"{cpath}: prior_max_curvature bounds a KF prior; a model with a linear_prior has none")
         from particlepred.learning.features import n_inputs
 
         hv = bool(cfg.get("hist_velocity", False))

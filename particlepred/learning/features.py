@@ -192,16 +192,21 @@ def choose_frames(scenes, routeset, routes="truth"):
     return rts, s0, probs
 
 
-def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None):
-    """The KF-CA prior of role ``j`` (0 pred, 1 ego) in x, y (W, F, 2), and each window's
+def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None, linear=None):
+    """The prior of role ``j`` (0 pred, 1 ego) in x, y (W, F, 2), and each window's
     uncertainty level (W,) (None without a :class:`NoisePrior`): the one KF ``kf[j]``, or the
     level's own. ``max_curvature`` bounds each filtered state's turn before it is extrapolated
     (:func:`~particlepred.kinematics.bound_turn`: a model's prior,
     :attr:`~particlepred.learning.predictor.CVAEPredictor.prior_max_curvature`); None gives the
-    KF-CA baseline."""
+    KF-CA baseline. With a ``linear`` prior
+    (:class:`~particlepred.learning.linear_prior.LinearPrior`) the prior is its map of the
+    window's level instead of a KF (``max_curvature`` then has no state to bound)."""
     role = ROLES[j]
     a, H = scenes.arrays, scenes.n_hist
     xy, v0 = a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0]
+    if linear is not None:
+        level = None if noise is None else noise.index(pos_std(scenes, role))
+        return linear.predict(scenes, j, n_future, np.zeros(len(xy), np.int64) if level is None else level), level
     if noise is None:
         return kf_ca(xy, v0, n_future, kf[j], max_curvature), None
     level = noise.index(pos_std(scenes, role))
@@ -213,7 +218,7 @@ def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None):
 
 
 def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n_future=None, targets=True,
-                surroundings=True, noise=None, max_curvature=None, hist_velocity=False):
+                surroundings=True, noise=None, max_curvature=None, hist_velocity=False, linear=None):
     """Features, prior and (if the future is in ``scenes``) targets for every window.
 
     Parameters
@@ -238,6 +243,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         Also give each vehicle's reported velocity at every history point, in the frame of its
         last velocity (:func:`velocity_history`; H × 2 inputs per vehicle): a second reading of
         the motion beside the positions the KF prior filters.
+    linear : LinearPrior, optional
+        The prior as a learned linear map of the history (:func:`kf_prior`), in place of the KF's.
     """
     a = scenes.arrays
     H = scenes.n_hist
@@ -250,7 +257,7 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
     for j, role in enumerate(ROLES):
         xy, psi = a[f"{role}_xy"], a[f"{role}_psi"]
         now, psi0 = xy[:, H - 1], psi[:, H - 1]
-        prior, level = kf_prior(scenes, j, F, kf, noise, max_curvature)
+        prior, level = kf_prior(scenes, j, F, kf, noise, max_curvature, linear)
         if noise is not None:
             levels[:, j], std = level, pos_std(scenes, role)
         s_now = np.zeros(W)

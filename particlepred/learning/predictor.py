@@ -71,7 +71,8 @@ class CVAEPredictor:
             raise DataError(f"the scenes step {float(dt):g} s, the model {self.kf[0].dt:g} s: resample them or use a model of their step")
         return build_batch(scenes, routeset, self.kf, routes, self.n_future, targets,
                            surroundings=self.model.config.use_surr, noise=self.noise_prior,
-                           max_curvature=self.prior_max_curvature, hist_velocity=self.hist_velocity)
+                           max_curvature=self.prior_max_curvature, hist_velocity=self.hist_velocity,
+                           linear=self.linear_prior)
 
     @property
     def hist_velocity(self):
@@ -90,9 +91,11 @@ class CVAEPredictor:
     def prior(self, scenes, j, n_future=None):
         """This model's prior of role ``j`` (0 pred, 1 ego) for every window of ``scenes``,
         in x, y (W, F, 2), F = ``n_future`` (default: the model's horizon): its KF (of each
-        window's uncertainty level, with a noise prior), its turn bounded. The KF-CA baseline is
+        window's uncertainty level, with a noise prior), its turn bounded, or its learned linear
+        map (:attr:`linear_prior`). The KF-CA baseline is
         :func:`~particlepred.learning.features.kf_prior` without the bound."""
-        return kf_prior(scenes, j, n_future or self.n_future, self.kf, self.noise_prior, self.prior_max_curvature)[0]
+        return kf_prior(scenes, j, n_future or self.n_future, self.kf, self.noise_prior, self.prior_max_curvature,
+                        self.linear_prior)[0]
 
     def y_scale(self, batch):
         """The residual scale of each window (W, 2, F, 2)."""
@@ -101,17 +104,30 @@ class CVAEPredictor:
             return np.broadcast_to(self.y_std, (W,) + self.y_std.shape)
         return np.stack([self.y_std[batch.levels[:, j], j] for j in range(len(ROLES))], 1)
 
+    def _parsed(self, key, parse):
+        """``meta[key]`` parsed by ``parse``, once per config object, not once per step; None
+        where the model has no such key."""
+        obj = self.meta.get(key)
+        if obj is None:
+            return None
+        cache = self.__dict__.setdefault("_parsed_cache", {})
+        if key not in cache or cache[key][0] is not obj:
+            cache[key] = (obj, parse(obj))
+        return cache[key][1]
+
+    @property
+    def linear_prior(self):
+        """The model's :class:`~particlepred.learning.linear_prior.LinearPrior`, or None (a model
+        whose prior is its KF)."""
+        from particlepred.learning.linear_prior import LinearPrior
+
+        return self._parsed("linear_prior", LinearPrior.from_dict)
+
     @property
     def noise_prior(self):
         """The model's :class:`~particlepred.learning.features.NoisePrior`, or None (a model of
         clean tracks, its prior the one KF in ``kf``)."""
-        obj = self.meta.get("noise_prior")
-        if obj is None:
-            return None
-        cached = getattr(self, "_noise_cache", None)
-        if cached is None or cached[0] is not obj:  # parsed once per config, not once per step
-            self._noise_cache = cached = (obj, NoisePrior.from_dict(obj))
-        return cached[1]
+        return self._parsed("noise_prior", NoisePrior.from_dict)
 
     def sample(self, batch, routeset, n, generator, calibrated=True):
         """``n`` joint futures per window.

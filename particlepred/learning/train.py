@@ -43,6 +43,9 @@ class TrainConfig:
     prior_max_curvature: float | None = None
     # each vehicle's reported velocity at every history point as inputs (features.build_batch)
     hist_velocity: bool = False
+    # the prior as a least-squares map of the history's positions and velocities (learning.linear_prior),
+    # fitted on the training windows per role and level, in place of the KF
+    linear_prior: bool = False
 
 
 def _tune_kfs(scenes, n_future):
@@ -139,9 +142,17 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
     k_max = config.prior_max_curvature  # a value out of range is refused by kinematics.bound_turn, here
+    if config.linear_prior and k_max is not None:
+        raise ValueError("prior_max_curvature bounds a KF prior's state; a linear prior has none (choose one)")
     hv = bool(config.hist_velocity)
-    tr = build_batch(train_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max, hist_velocity=hv)
-    va = build_batch(val_scenes, routeset, kf, config.frames, noise=noise, max_curvature=k_max, hist_velocity=hv)
+    linear = None
+    if config.linear_prior:
+        from particlepred.learning.linear_prior import fit_linear_prior
+
+        linear = fit_linear_prior(train_scenes, noise, F)
+    kw = dict(noise=noise, max_curvature=k_max, hist_velocity=hv, linear=linear)
+    tr = build_batch(train_scenes, routeset, kf, config.frames, **kw)
+    va = build_batch(val_scenes, routeset, kf, config.frames, **kw)
     tr, dropped = frame_failures_dropped(tr)
     va, dropped_va = frame_failures_dropped(va, like=tr)
     x_mean, x_std = tr.x.mean(0), tr.x.std(0) + 1e-6
@@ -160,6 +171,8 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
         extra["prior_max_curvature"] = float(k_max)
     if hv:
         extra["hist_velocity"] = True
+    if linear is not None:
+        extra["linear_prior"] = linear.as_dict()
     pred = CVAEPredictor(model, x_mean, x_std, y_std, kf, extra)
     Xt, St, Mt = pred.tensors(tr)
     Yt = torch.as_tensor(tr.target / pred.y_scale(tr), dtype=torch.float32)
