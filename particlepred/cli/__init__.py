@@ -68,8 +68,8 @@ def build_parser():
     p.add_argument("--hist-velocity", action="store_true",
                    help="also give the model each vehicle's reported velocity at every history point")
     p.add_argument("--linear-prior", action="store_true",
-                   help="decode on a least-squares map of the history's positions and velocities, fitted per role and "
-                        "tracker level on the training windows, instead of the KF prior")
+                   help="with --noise-aware: tracked histories decode on a least-squares map of their positions and "
+                        "velocities, fitted per role and tracker level on the training windows, instead of their KF")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

@@ -31,8 +31,8 @@ def cmd_train(args):
         raise ParticlepredError("no training recordings left after the validation split")
     if args.copies > 1 and not args.tracker_noise:
         raise ParticlepredError("--copies repeats the clean and the tracked windows: add --tracker-noise")
-    if args.linear_prior and args.prior_max_curvature is not None:
-        raise ParticlepredError("--prior-max-curvature bounds the KF prior's state; --linear-prior has none: choose one")
+    if args.linear_prior and not args.noise_aware:
+        raise ParticlepredError("--linear-prior maps tracked histories, one map per tracker level: add --noise-aware")
     if args.noise_aware and not args.tracker_noise:
         raise ParticlepredError("--noise-aware needs tracked windows to tune on: add --tracker-noise")
     n_future = int(round(args.horizon / 0.2))

@@ -61,7 +61,8 @@ def _turn_bound_lines(predictor):
            f"at inference; the weights were trained with κ = {k_train:g} 1/m")
     return [f"- the prior's turn is bounded: each filtered state's acceleration across its velocity is clipped to "
             f"±κ v² with κ = {k:g} 1/m (a {1 / k:g} m turning radius) at {TURN_MIN_SPEED:g} m/s and faster "
-            f"(`bound_turn` in `particlepred/kinematics.py`), {how}"]
+            f"(`bound_turn` in `particlepred/kinematics.py`), {how}"
+            + ("; at the levels that keep their KF" if predictor.linear_prior is not None else "")]
 
 
 def write_card(folder, predictor, result=None, eval_command=None, name=None):
@@ -74,9 +75,9 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         f"# {name or os.path.basename(os.path.normpath(folder))} — model card",
         "",
         f"CVAE over the joint (pred, ego) future, {meta.get('horizon_s', c.n_future * 0.2):g} s at 5 Hz from 1 s of history,"
-        + (" decoding Frenet residuals on a linear map of the history fitted in training (`particlepred/learning/`)."
-         if predictor.linear_prior is not None else
-         " decoding Frenet residuals on filterpy's constant-acceleration KF (`particlepred/learning/`)."),
+        + " decoding Frenet residuals on filterpy's constant-acceleration KF"
+        + (" (on a learned linear map for tracked histories)" if predictor.linear_prior is not None else "")
+        + " (`particlepred/learning/`).",
         "",
         "## Data and split",
         "",
@@ -93,19 +94,16 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         "",
         f"- config: `{json.dumps(c.as_dict())}`",
         *([f"- KF prior (pred, ego): `{json.dumps([k.__dict__ for k in predictor.kf])}` (tuned on the training windows)"]
-          if predictor.noise_prior is None and predictor.linear_prior is None else []),
+          if predictor.noise_prior is None else []),
         *([f"- noise-aware prior: one KF per reported position std "
            f"({', '.join(f'{v:.3f}' for v in predictor.noise_prior.pos_std)} m), each tuned on the training windows "
            f"of its level (pred: {', '.join(f'q {k.q:g} r {k.r:g}' for k in predictor.noise_prior.kf[0])}); "
            "the std is an input, and the residuals are normalised per level (`NoisePrior` in "
-           "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None and predictor.linear_prior is None
-          else []),
-        *(["- learned linear prior: a least-squares map from each history's positions and reported velocities (in the frame of "
-           "its last velocity) to its future, fitted on the training windows per role"
-           + (f" and per reported position std ({', '.join(f'{v:.3f}' for v in predictor.noise_prior.pos_std)} m); "
-              "the std is an input, and the residuals are normalised per level" if predictor.noise_prior is not None
-              else "")
-           + " (`LinearPrior` in `particlepred/learning/linear_prior.py`)"] if predictor.linear_prior is not None else []),
+           "`particlepred/learning/features.py`)"] if predictor.noise_prior is not None else []),
+        *(["- learned linear prior at the tracked levels: those windows decode on a least-squares map from the "
+           "history's positions and reported velocities (in the frame of its last velocity) to its future, fitted per "
+           "role and level on the training windows, in place of the level's KF; the clean level keeps its KF "
+           "(`LinearPrior` in `particlepred/learning/linear_prior.py`)"] if predictor.linear_prior is not None else []),
         *_turn_bound_lines(predictor),
         *(["- inputs also hold each vehicle's reported velocity at every history point, in the frame of its "
            "last velocity (`hist_velocity`, `velocity_history` in `particlepred/learning/features.py`)"]

@@ -67,20 +67,27 @@ CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "hor
 
 
 def _checked_linear_prior(obj, where, n_levels, n_future, n_hist):
-    """The ``linear_prior`` of a model: finite weights of shape (2 roles, levels, design, 2 F)."""
+    """The ``linear_prior`` of a model: per level a use flag, and finite weights of shape
+    (2 roles, levels, design, 2 F), numbers only."""
     from particlepred.learning.linear_prior import n_design
 
-    if not (isinstance(obj, dict) and set(obj) == {"weights"}):
-        raise DataError(f"{where}: expected an object with the one field 'weights'")
-    want = (2, n_levels or 1, n_design(n_hist), 2 * n_future)
+    if n_levels is None:
+        raise DataError(f"{where}: a linear prior maps tracked levels: the model needs a noise_prior")
+    if not (isinstance(obj, dict) and set(obj) == {"weights", "used"}):
+        raise DataError(f"{where}: expected an object with the fields 'weights' and 'used'")
+    used = obj["used"]
+    if not (isinstance(used, list) and len(used) == n_levels and all(isinstance(u, bool) for u in used)):
+        raise DataError(f"{where}: used must list {n_levels} true/false flags, one per level")
+    want = (2, n_levels, n_design(n_hist), 2 * n_future)
     try:
-        w = np.asarray(obj["weights"], dtype=np.float64)
+        w = np.asarray(obj["weights"], dtype=object)
     except (TypeError, ValueError):
-        raise DataError(f"{where}: weights must be a nested list of numbers of shape {want}") from None
-    if w.shape != want:
-        raise DataError(f"{where}: weights must have shape {want} (roles, levels, design, 2 x steps), got {w.shape}")
-    if not np.isfinite(w).all():
-        raise DataError(f"{where}: weights must be finite")
+        w = None
+    if w is None or w.shape != want:
+        raise DataError(f"{where}: weights must be a nested list of shape {want} (roles, levels, design, 2 x steps)"
+                        + ("" if w is None else f", got {w.shape}"))
+    if not all(is_number(v, -1e6, 1e6) for v in w.ravel()):
+        raise DataError(f"{where}: weights must be finite numbers within +-1e6")
 
 
 def check_meta_keys(meta, where):
@@ -151,8 +158,6 @@ def read_config(cpath):
             from particlepred.learning.features import N_HIST
 
             _checked_linear_prior(cfg["linear_prior"], f"{cpath}: linear_prior", n_levels, cvae["n_future"], N_HIST)
-            if cfg.get("prior_max_curvature") is not None:
-                raise DataError(f"{cpath}: prior_max_curvature bounds a KF prior; a model with a linear_prior has none")
         from particlepred.learning.features import n_inputs
 
         hv = bool(cfg.get("hist_velocity", False))

@@ -199,21 +199,21 @@ def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None, linear=Non
     (:func:`~particlepred.kinematics.bound_turn`: a model's prior,
     :attr:`~particlepred.learning.predictor.CVAEPredictor.prior_max_curvature`); None gives the
     KF-CA baseline. With a ``linear`` prior
-    (:class:`~particlepred.learning.linear_prior.LinearPrior`) the prior is its map of the
-    window's level instead of a KF (``max_curvature`` then has no state to bound)."""
+    (:class:`~particlepred.learning.linear_prior.LinearPrior`, which needs ``noise``) a window of
+    a level the map is used at takes the map instead of its KF (and so has no state to bound)."""
     role = ROLES[j]
     a, H = scenes.arrays, scenes.n_hist
     xy, v0 = a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, 0]
-    if linear is not None:
-        level = None if noise is None else noise.index(pos_std(scenes, role))
-        return linear.predict(scenes, j, n_future, np.zeros(len(xy), np.int64) if level is None else level), level
     if noise is None:
         return kf_ca(xy, v0, n_future, kf[j], max_curvature), None
     level = noise.index(pos_std(scenes, role))
     prior = np.zeros((len(xy), n_future, 2))
     for lv in np.unique(level):
         m = level == lv
-        prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv], max_curvature)
+        if linear is not None and linear.used[lv]:
+            prior[m] = linear.predict(scenes if m.all() else scenes.take(m), j, n_future, level[m])
+        else:
+            prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv], max_curvature)
     return prior, level
 
 
@@ -244,7 +244,8 @@ def build_batch(scenes, routeset, kf=(KFConfig(), KFConfig()), routes="truth", n
         last velocity (:func:`velocity_history`; H × 2 inputs per vehicle): a second reading of
         the motion beside the positions the KF prior filters.
     linear : LinearPrior, optional
-        The prior as a learned linear map of the history (:func:`kf_prior`), in place of the KF's.
+        The tracked levels' prior as a learned linear map of the history (:func:`kf_prior`), in
+        place of their KFs.
     """
     a = scenes.arrays
     H = scenes.n_hist

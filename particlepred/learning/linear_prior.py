@@ -1,19 +1,27 @@
-"""A learned linear prior: the least-squares predictor of the future from the whole history.
+"""A learned linear prior for tracked histories: the least-squares predictor of the future from
+the tracker's positions and velocities.
 
-The KF-CA prior reads a history through a constant-acceleration model and a velocity at the
-first point only. A recording (or a tracker) reports a velocity at every point too, and the
-two readings together say more than six positions do: on the validation recordings 028–031, at
-1 s, a linear map from the history's positions and velocities to the future misses the pred by
-0.055 m (ego 0.089 m), where the tuned KF-CA misses it by 0.247 m (0.244 m) and the same map on
-the positions alone by 0.111 m (0.146 m). :class:`LinearPrior` is that map, fitted by
-least squares on the training windows, one per role and per tracker uncertainty level (a tracked
-history's errors are correlated in time; a map fitted on histories of its level weights them as
-that level's tracker made them). The CVAE decodes its residuals on it in place of the KF's.
+A tracker's successive estimates are filtered, so their errors are correlated in time, and it
+reports a velocity at every point. The noise-aware KF prior
+(:class:`~particlepred.learning.features.NoisePrior`) copes by trusting each position less,
+with (q, r) tuned per level; it still reads the velocity at the first point only.
+:class:`LinearPrior` instead fits, per role and per tracked uncertainty level, the linear map from
+a history's positions and velocities to its future that is best on that level's training windows:
+it weights each estimate by how its errors are correlated with the others', as the training
+tracker made them. On the validation recordings 028–031 at 10 cm of tracker noise the map misses
+the pred at 1 s by 0.82 m where the level's tuned KF misses by 1.03 m, and it stays ahead with a
+tracker of four times less or more process noise than the one it was fitted behind (0.92 /
+0.89 m against 0.99 / 1.08 m) and with 0.1 m/s of extra velocity noise (0.86 against 1.03 m).
+
+The clean level (the recordings' own smoothed tracks, reported std 0) keeps its KF. There, a
+free linear map learns the recordings' post-processing rather than the motion: the same fit
+misses the pred by 0.055 m at 1 s on the recordings, and by 3.9 m once their velocities carry
+5 cm/s of noise (the KF: 0.247 m either way).
 
 Inputs, per window and role, in the frame of the last reported velocity
 (:func:`~particlepred.geometry.heading.velocity_heading`): the history's positions relative to
-the current one, every reported velocity, and a constant. Outputs: the future positions
-relative to the current one, in that frame.
+the current one and every reported velocity; no constant, so a vehicle at rest is predicted at
+rest. Outputs: the future positions relative to the current one, in that frame.
 """
 
 from __future__ import annotations
@@ -22,27 +30,47 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from particlepred.errors import ParticlepredError
 from particlepred.geometry.heading import velocity_heading
 
-MIN_WINDOWS = 50  # a level with fewer training windows for a role takes the nearest fitted level
+MIN_WINDOWS = 500  # a tracked level with fewer training windows for a role takes the nearest fitted level
 
 
 def n_design(n_hist):
-    """Width of the design row: (H - 1) relative positions and H velocities, each 2-D, and 1."""
-    return 2 * (n_hist - 1) + 2 * n_hist + 1
+    """Width of a design row: (H - 1) relative positions and H velocities, each 2-D.
+
+    Examples
+    --------
+    >>> n_design(6)
+    22
+    """
+    return 2 * (n_hist - 1) + 2 * n_hist
 
 
 def design(scenes, role):
-    """Design rows (W, D) of ``role``'s histories, with the rotation world → local (W, 2, 2) and
-    the current positions (W, 2) that map a prediction back.
+    """Design rows of ``role``'s histories.
+
+    Parameters
+    ----------
+    scenes : SceneSet
+    role : {"pred", "ego"}
+
+    Returns
+    -------
+    X : ndarray, shape (W, D)
+        :func:`n_design` columns per window.
+    R : ndarray, shape (W, 2, 2)
+        Each window's rotation world → local.
+    now : ndarray, shape (W, 2)
+        The current positions, which map a prediction back.
 
     Examples
     --------
     >>> from particlepred.resources import embedded_scenes
     >>> _, sc = embedded_scenes()
     >>> X, R, now = design(sc, "pred")
-    >>> X.shape[1] == n_design(sc.n_hist), bool(np.allclose(X[:, -1], 1.0))
-    (True, True)
+    >>> X.shape[1] == n_design(sc.n_hist)
+    True
     """
     a, H = scenes.arrays, scenes.n_hist
     xy, v, psi = a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H], a[f"{role}_psi"][:, :H]
@@ -53,86 +81,115 @@ def design(scenes, role):
     now = xy[:, -1]
     rel = np.einsum("wij,wtj->wti", R, xy[:, :-1] - now[:, None])
     vel = np.einsum("wij,wtj->wti", R, v)
-    X = np.concatenate([rel.reshape(len(xy), -1), vel.reshape(len(xy), -1), np.ones((len(xy), 1))], 1)
-    return X, R, now
+    return np.concatenate([rel.reshape(len(xy), -1), vel.reshape(len(xy), -1)], 1), R, now
 
 
 @dataclass(frozen=True)
 class LinearPrior:
-    """Least-squares maps from a history's design row to its future, per role and uncertainty level.
+    """Least-squares maps from a history's design row to its future, per role and level.
 
     Attributes
     ----------
     weights : ndarray, shape (2, L, D, 2F)
-        Roles (pred, ego), L levels (1 without a noise prior; else the
-        :class:`~particlepred.learning.features.NoisePrior`'s), D :func:`n_design`, F steps
-        (x, y interleaved in the local frame).
+        Roles (pred, ego), the L levels of the model's
+        :class:`~particlepred.learning.features.NoisePrior`, D :func:`n_design`, F steps (x, y
+        interleaved, in the local frame).
+    used : tuple of bool
+        Per level, whether its windows take the map (False: the level's KF; the clean level).
 
     Examples
     --------
     >>> import numpy as np
-    >>> from particlepred.resources import embedded_scenes
-    >>> _, sc = embedded_scenes()
-    >>> lp = fit_linear_prior(sc, None, 5)
-    >>> lp.predict(sc, 0, 5, np.zeros(sc.n_windows, int)).shape == (sc.n_windows, 5, 2)
-    True
-    >>> LinearPrior.from_dict(lp.as_dict()).weights.tolist() == lp.weights.tolist()
-    True
+    >>> lp = LinearPrior(np.zeros((2, 2, n_design(6), 10)), (False, True))
+    >>> lp.n_future, LinearPrior.from_dict(lp.as_dict()).used
+    (5, (False, True))
     """
 
     weights: np.ndarray
+    used: tuple
 
     @property
     def n_future(self):
         return self.weights.shape[-1] // 2
 
     def predict(self, scenes, j, n_future, level):
-        """Role ``j``'s (0 pred, 1 ego) prior in x, y (W, n_future, 2), each window by its
-        ``level`` (W,) map; a shorter ``n_future`` than the fit's takes its first steps."""
+        """Role ``j``'s (0 pred, 1 ego) map in x, y.
+
+        Parameters
+        ----------
+        scenes : SceneSet
+        j : int
+        n_future : int
+            At most the fit's steps; a shorter horizon takes the first ones.
+        level : ndarray of int, shape (W,)
+            Each window's level.
+
+        Returns
+        -------
+        ndarray, shape (W, n_future, 2)
+            NaN for the windows of a level the map is not used at.
+        """
         if n_future > self.n_future:
             raise ValueError(f"the linear prior was fitted for {self.n_future} steps, asked for {n_future}")
         X, R, now = design(scenes, ("pred", "ego")[j])
-        W = self.weights[j][np.asarray(level, dtype=np.int64)]  # (W, D, 2F)
-        local = np.einsum("wd,wdk->wk", X, W).reshape(len(X), -1, 2)[:, :n_future]
+        if X.shape[1] != self.weights.shape[2]:
+            raise ValueError(f"the linear prior reads histories of {(self.weights.shape[2] + 2) // 4} points, "
+                             f"got {scenes.n_hist}")
+        level = np.asarray(level, dtype=np.int64)
+        local = np.full((len(X), 2 * self.n_future), np.nan)
+        for lv in np.unique(level):  # one weight matrix per level, never one per window
+            if self.used[lv]:
+                m = level == lv
+                local[m] = X[m] @ self.weights[j, lv]
+        local = local.reshape(len(X), -1, 2)[:, :n_future]
         return np.einsum("wji,wtj->wti", R, local) + now[:, None]
 
     def as_dict(self):
-        return {"weights": self.weights.tolist()}
+        return {"weights": self.weights.tolist(), "used": list(self.used)}
 
     @classmethod
     def from_dict(cls, obj):
-        return cls(np.asarray(obj["weights"], dtype=np.float64))
+        return cls(np.asarray(obj["weights"], dtype=np.float64), tuple(bool(u) for u in obj["used"]))
 
 
 def fit_linear_prior(scenes, noise, n_future):
     """Fit a :class:`LinearPrior` on the training windows ``scenes`` (their first ``n_future``
-    future steps), per role and per ``noise`` level (a NoisePrior, or None for one map).
+    future steps), per role and per tracked level of ``noise`` (a NoisePrior).
 
-    Windows with a missing value are left out; a level a role has fewer than
-    :data:`MIN_WINDOWS` windows of takes the nearest level fitted. The fit is the minimum-norm
-    least-squares solution (``numpy.linalg.lstsq``), so a design column that carries nothing
-    (a history whose velocities are its positions' differences) costs no tuning constant.
+    Windows with a missing value are left out. A tracked level a role has fewer than
+    :data:`MIN_WINDOWS` windows of takes the nearest fitted tracked level. The fit is the
+    least-squares solution (``numpy.linalg.lstsq``): tracked histories' noise keeps the design
+    well conditioned, so no regularising constant is needed.
+
+    Raises
+    ------
+    ParticlepredError
+        Without a noise prior, or where no tracked level has enough windows for a role.
     """
     from particlepred.scenes.dataset import pos_std
 
+    if noise is None:
+        raise ParticlepredError("a linear prior is fitted on tracked histories: train with a noise prior "
+                                "(--noise-aware --tracker-noise)")
     a, H = scenes.arrays, scenes.n_hist
-    D = n_design(H)
-    n_levels = 1 if noise is None else len(noise.pos_std)
-    out = np.zeros((2, n_levels, D, 2 * n_future))
+    D, L = n_design(H), len(noise.pos_std)
+    used = tuple(float(s) > 0 for s in noise.pos_std)
+    out = np.zeros((2, L, D, 2 * n_future))
     for j, role in enumerate(("pred", "ego")):
         X, R, now = design(scenes, role)
         Y = np.einsum("wij,wtj->wti", R, a[f"{role}_xy"][:, H : H + n_future] - now[:, None]).reshape(len(X), -1)
         ok = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
-        level = np.zeros(len(X), np.int64) if noise is None else noise.index(pos_std(scenes, role))
+        level = noise.index(pos_std(scenes, role))
         fitted = []
-        for k in range(n_levels):
+        for k in range(L):
             m = ok & (level == k)
-            if m.sum() < MIN_WINDOWS:
-                continue
-            out[j, k] = np.linalg.lstsq(X[m], Y[m], rcond=None)[0]
-            fitted.append(k)
+            if used[k] and m.sum() >= MIN_WINDOWS:
+                out[j, k] = np.linalg.lstsq(X[m], Y[m], rcond=None)[0]
+                fitted.append(k)
         if not fitted:
-            raise ValueError(f"the linear prior needs at least {MIN_WINDOWS} complete {role} windows, got {int(ok.sum())}")
-        for k in set(range(n_levels)) - set(fitted):
-            out[j, k] = out[j, min(fitted, key=lambda f: abs(f - k))]
-    return LinearPrior(out)
+            raise ParticlepredError(f"the linear prior needs {MIN_WINDOWS} complete tracked {role} windows at one "
+                                    f"level at least; the training set has none that many")
+        for k in range(L):
+            if used[k] and k not in fitted:
+                out[j, k] = out[j, min(fitted, key=lambda f: abs(f - k))]
+    return LinearPrior(out, used)

@@ -43,8 +43,8 @@ class TrainConfig:
     prior_max_curvature: float | None = None
     # each vehicle's reported velocity at every history point as inputs (features.build_batch)
     hist_velocity: bool = False
-    # the prior as a least-squares map of the history's positions and velocities (learning.linear_prior),
-    # fitted on the training windows per role and level, in place of the KF
+    # with noise_aware: the tracked levels' prior as a least-squares map of the history's positions
+    # and velocities (learning.linear_prior), fitted on their training windows, in place of their KFs
     linear_prior: bool = False
 
 
@@ -142,8 +142,6 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
     k_max = config.prior_max_curvature  # a value out of range is refused by kinematics.bound_turn, here
-    if config.linear_prior and k_max is not None:
-        raise ValueError("prior_max_curvature bounds a KF prior's state; a linear prior has none (choose one)")
     hv = bool(config.hist_velocity)
     linear = None
     if config.linear_prior:

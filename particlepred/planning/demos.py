@@ -81,7 +81,7 @@ def problems(scenes, routeset, nominal="kf", kf=KFConfig(), v_des="hist_max", eg
     nominal : {"kf", "ctra", "frenet"}
         The state-keeping future the controls deviate from (see the module docstring).
     kf : KFConfig
-        The pred's KF (the CVAE's pred prior, ``predictor.kf[0]``).
+        The pred's KF (the CVAE's clean-track pred KF, ``predictor.kf[0]``).
     v_des : {"hist_max", "hist_mean", "current"}
     ego_xy : ndarray (W, F, 2), optional
         The ego plan; defaults to the ego's recorded future.

@@ -239,7 +239,8 @@ class PairModel:
         if self.rational_kind == "null":  # the frame route's problem only: it prices the draws
             (p,), _ = self.cost_model.problems(one, self.routeset, ego_xy=plan[None], windows=[0], routes=[route],
                                                demos=False)
-            # the CVAE's own pred prior (with a noise prior, the KF of this history's level)
+            # the CVAE's own pred prior (with a noise prior, the KF of this history's level, or its
+            # linear map where the model maps that level)
             mean = self.predictor.prior(one, 0)[0]
             s, d = self.routeset.paths[route].to_frenet(mean[None])
             return Rational(None, p, NullDensity(mean, self.null_sigma_m), self.routeset.paths[route],
