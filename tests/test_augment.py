@@ -109,3 +109,20 @@ def test_a_noise_prior_takes_each_window_s_level_and_adds_it_as_an_input(scenes,
     got = b1.prior_sd[W:, 0]
     s, d = ft_routes.paths[int(b1.routes[W, 0])].to_frenet(ref[:1])
     np.testing.assert_allclose(got[0, :, 1], d[0], atol=1e-9)
+
+
+def test_jittered_velocities_move_the_history_velocities_only(scenes):
+    from particlepred.learning.augment import jittered_velocities
+
+    j = jittered_velocities(scenes, 0.1, np.random.default_rng(0))
+    H = scenes.n_hist
+    for k, v in scenes.arrays.items():
+        if k in ("ego_v", "pred_v"):
+            np.testing.assert_array_equal(j.arrays[k][:, H:], v[:, H:])
+            d = j.arrays[k][:, :H] - v[:, :H]
+            assert 0.09 < np.std(d) < 0.11 and abs(np.mean(d)) < 0.01
+        else:
+            np.testing.assert_array_equal(j.arrays[k], v)
+    np.testing.assert_array_equal(jittered_velocities(scenes, 0.1, np.random.default_rng(0)).pred_v, j.pred_v)
+    with pytest.raises(ValueError, match="sigma_mps"):
+        jittered_velocities(scenes, float("nan"), np.random.default_rng(0))

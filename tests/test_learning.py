@@ -246,6 +246,7 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     ("kf", "q", "30", "q must be"), ("kf", "r", -0.1, "r must be"), ("kf", None, None, "two filters"),
     *[("top", "prior_max_curvature", v, "prior_max_curvature must be") for v in (-0.1, 0.0, "0.2", 11.0, float("nan"))],
     *[("top", "hist_velocity", v, "hist_velocity must be true or false") for v in (1, "yes", None)],
+    *[("top", "velocity_jitter_mps", v, "velocity_jitter_mps must be") for v in (-0.1, "0.1", True, 11.0, float("nan"))],
     ("top", "hist_velocity", True, "n_x is .* takes .* inputs"), ("cvae", "n_x", 67, "n_x is 67, but .* takes"),
 ])
 def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_path, where, key, value, match):

@@ -67,6 +67,9 @@ def build_parser():
                         "in training and in the saved model (default: the plain KF-CA prior)")
     p.add_argument("--hist-velocity", action="store_true",
                    help="also give the model each vehicle's reported velocity at every history point")
+    p.add_argument("--velocity-jitter", type=float, default=0.0, metavar="M_PER_S",
+                   help="add N(0, this^2) noise to the clean training windows' history velocities, so the model "
+                        "does not lean on how the recordings smoothed velocities and positions together (default 0)")
     p.add_argument("--linear-prior", action="store_true",
                    help="with --noise-aware: tracked histories decode on a least-squares map of their positions and "
                         "velocities, fitted per role and tracker level on the training windows, instead of their KF")

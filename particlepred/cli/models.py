@@ -31,6 +31,8 @@ def cmd_train(args):
         raise ParticlepredError("no training recordings left after the validation split")
     if args.copies > 1 and not args.tracker_noise:
         raise ParticlepredError("--copies repeats the clean and the tracked windows: add --tracker-noise")
+    if not (np.isfinite(args.velocity_jitter) and 0 <= args.velocity_jitter <= 10):
+        raise ParticlepredError(f"--velocity-jitter must be in [0, 10] m/s, got {args.velocity_jitter}")
     if args.linear_prior and not args.noise_aware:
         raise ParticlepredError("--linear-prior maps tracked histories, one map per tracker level: add --noise-aware")
     if args.noise_aware and not args.tracker_noise:
@@ -52,6 +54,14 @@ def cmd_train(args):
         # --copies repeats both in training, each tracked copy with its own noise
         rng = np.random.default_rng(args.seed)
         tr = SceneSet.concat([part for _ in range(args.copies) for part in (tr, tracked_histories(tr, args.tracker_noise, rng))])
+    if args.velocity_jitter:
+        from particlepred.learning.augment import jittered_velocities
+        from particlepred.scenes.dataset import pos_std
+
+        # the clean training windows only: a tracked copy's velocities are its tracker's already
+        clean = (pos_std(tr, "ego") == 0) & (pos_std(tr, "pred") == 0)
+        jit = jittered_velocities(tr.take(clean), args.velocity_jitter, np.random.default_rng([args.seed, 1]))
+        tr = SceneSet.concat([jit, tr.take(~clean)])
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
                       noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature,
@@ -62,6 +72,7 @@ def cmd_train(args):
         f"{args.scenario}.npz", train_files=[os.path.basename(f)[:-4] for f in files],
         val_files=[os.path.basename(f)[:-4] for f in val], n_train_windows=tr.n_windows,
         n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance, tracker_noise_m=args.tracker_noise,
+        **({"velocity_jitter_mps": args.velocity_jitter} if args.velocity_jitter else {}),
         command="particlepred " + " ".join(args.argv),
     )
     from particlepred._interrupt import staged_dir

@@ -132,3 +132,33 @@ def tracked_histories(scenes, max_sigma_m, rng, levels=6, exact=False):
         psi = a["surr_psi"][:, :, :H].reshape(W * K, H)
         a["surr_psi"][:, :, :H] = np.where(sig[:, None] > 0, velocity_heading(sv, psi), psi).reshape(W, K, H)
     return SceneSet(a, scenes.meta)
+
+
+def jittered_velocities(scenes, sigma_mps, rng):
+    """A copy of ``scenes`` whose ego and pred history velocities carry N(0, ``sigma_mps``²) noise
+    per axis and point; positions, futures and everything else stay as recorded.
+
+    The recordings' reported velocities and positions were smoothed together, and a model that
+    reads both at every history point can lean on that relation, which another source's velocities
+    (a finite difference, another smoother) do not share: on validation 028–031 the stop-23 1 s
+    default's ego error at 1 s goes from 0.108 to 0.234 m when the velocities are
+    ``numpy.gradient`` of the positions. Training on jittered velocities takes that reliance away.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from particlepred.resources import embedded_scenes
+    >>> rs, sc = embedded_scenes()
+    >>> j = jittered_velocities(sc, 0.1, np.random.default_rng(0))
+    >>> H = sc.n_hist
+    >>> bool(np.array_equal(j.pred_xy, sc.pred_xy)), round(float(np.std(j.pred_v[:, :H] - sc.pred_v[:, :H])), 1)
+    (True, 0.1)
+    """
+    if not (np.isfinite(sigma_mps) and sigma_mps >= 0):
+        raise ValueError(f"sigma_mps must be finite and >= 0, got {sigma_mps!r}")
+    a = {k: np.array(v) for k, v in scenes.arrays.items()}
+    H = scenes.n_hist
+    for role in ("ego", "pred"):
+        v = a[f"{role}_v"]
+        v[:, :H] = v[:, :H] + rng.normal(0.0, sigma_mps, v[:, :H].shape)
+    return SceneSet(a, scenes.meta)
