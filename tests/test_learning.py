@@ -246,7 +246,6 @@ def test_a_noise_aware_model_tunes_a_prior_per_level_and_round_trips(embedded, f
     ("kf", "q", "30", "q must be"), ("kf", "r", -0.1, "r must be"), ("kf", None, None, "two filters"),
     *[("top", "prior_max_curvature", v, "prior_max_curvature must be") for v in (-0.1, 0.0, "0.2", 11.0, float("nan"))],
     *[("top", "hist_velocity", v, "hist_velocity must be true or false") for v in (1, "yes", None)],
-    *[("top", "velocity_jitter_mps", v, "velocity_jitter_mps must be") for v in (-0.1, "0.1", True, 11.0, float("nan"))],
     ("top", "hist_velocity", True, "n_x is .* takes .* inputs"), ("cvae", "n_x", 67, "n_x is 67, but .* takes"),
 ])
 def test_a_bad_model_config_is_one_line_before_anything_is_allocated(tiny, tmp_path, where, key, value, match):
@@ -535,3 +534,17 @@ def test_a_frame_failure_is_dropped_before_it_sets_a_level_s_scale():
     assert n_va == 10 and len(va.x) == 0
     same, n0 = frame_failures_dropped(dataclasses.replace(_batch(target, levels), target=None))
     assert n0 == 0 and len(same.x) == 3000
+
+
+def test_velocity_jitter_moves_the_training_inputs_only_and_keeps_the_kfs_tuned_as_recorded(embedded, ft_routes):
+    """``velocity_jitter`` jitters the clean training windows' history velocities after the prior
+    KFs are tuned on them as recorded, so the KF-CA baseline is the same as without it."""
+    tr, va = embedded
+    cfg = TrainConfig(epochs=1, hidden=16, z_dim=2, seed=4, hist_velocity=True)
+    plain, _ = train_cvae(tr, va, ft_routes, cfg, progress=False)
+    jit, _ = train_cvae(tr, va, ft_routes, dataclasses.replace(cfg, velocity_jitter=0.1), progress=False)
+    assert jit.kf == plain.kf
+    assert not np.allclose(jit.x_mean, plain.x_mean) and not np.allclose(jit.x_std, plain.x_std)
+    assert jit.meta["train_config"]["velocity_jitter"] == 0.1
+    with pytest.raises(ValueError, match="velocity_jitter"):
+        train_cvae(tr, va, ft_routes, dataclasses.replace(cfg, velocity_jitter=-1.0), progress=False)

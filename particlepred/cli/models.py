@@ -54,25 +54,18 @@ def cmd_train(args):
         # --copies repeats both in training, each tracked copy with its own noise
         rng = np.random.default_rng(args.seed)
         tr = SceneSet.concat([part for _ in range(args.copies) for part in (tr, tracked_histories(tr, args.tracker_noise, rng))])
-    if args.velocity_jitter:
-        from particlepred.learning.augment import jittered_velocities
-        from particlepred.scenes.dataset import pos_std
 
-        # the clean training windows only: a tracked copy's velocities are its tracker's already
-        clean = (pos_std(tr, "ego") == 0) & (pos_std(tr, "pred") == 0)
-        jit = jittered_velocities(tr.take(clean), args.velocity_jitter, np.random.default_rng([args.seed, 1]))
-        tr = SceneSet.concat([jit, tr.take(~clean)])
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
                       noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature,
-                      hist_velocity=args.hist_velocity, linear_prior=args.linear_prior)
+                      hist_velocity=args.hist_velocity, linear_prior=args.linear_prior,
+                      velocity_jitter=args.velocity_jitter)
     pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
     pred.meta.update(
         scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or
         f"{args.scenario}.npz", train_files=[os.path.basename(f)[:-4] for f in files],
         val_files=[os.path.basename(f)[:-4] for f in val], n_train_windows=tr.n_windows,
         n_val_windows=va.n_windows, exclude_entrance=args.exclude_entrance, tracker_noise_m=args.tracker_noise,
-        **({"velocity_jitter_mps": args.velocity_jitter} if args.velocity_jitter else {}),
         command="particlepred " + " ".join(args.argv),
     )
     from particlepred._interrupt import staged_dir

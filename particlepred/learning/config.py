@@ -63,7 +63,7 @@ def _checked_noise_prior(obj, where, step=STEP_S):
 # every top-level field a config may hold: the architecture, the priors and the training record
 CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "horizon_s", "n_train_windows",
                          "n_val_windows", "exclude_entrance", "tracker_noise_m", "prior_max_curvature", "hist_velocity",
-                         "frame_failures_dropped", "linear_prior", "velocity_jitter_mps", *META_TYPES})
+                         "frame_failures_dropped", "linear_prior", *META_TYPES})
 
 
 def _checked_linear_prior(obj, where, n_levels, n_future, n_hist):
@@ -118,8 +118,6 @@ def _checked_meta(cfg, n_future, cpath, step=STEP_S):
         raise DataError(f"{cpath}: exclude_entrance must be a lanelet id or null, got {cfg['exclude_entrance']!r}")
     if "tracker_noise_m" in cfg and not is_number(cfg["tracker_noise_m"], 0.0, 100.0):
         raise DataError(f"{cpath}: tracker_noise_m must be a number in [0, 100], got {cfg['tracker_noise_m']!r}")
-    if "velocity_jitter_mps" in cfg and not is_number(cfg["velocity_jitter_mps"], 0.0, 10.0):
-        raise DataError(f"{cpath}: velocity_jitter_mps must be a number in [0, 10], got {cfg['velocity_jitter_mps']!r}")
     if "hist_velocity" in cfg and not isinstance(cfg["hist_velocity"], bool):
         raise DataError(f"{cpath}: hist_velocity must be true or false, got {cfg['hist_velocity']!r}")
     ff = cfg.get("frame_failures_dropped")

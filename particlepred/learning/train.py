@@ -46,6 +46,9 @@ class TrainConfig:
     # with noise_aware: the tracked levels' prior as a least-squares map of the history's positions
     # and velocities (learning.linear_prior), fitted on their training windows, in place of their KFs
     linear_prior: bool = False
+    # m/s: N(0, this^2) on the clean training windows' history velocities, after the KFs are tuned
+    # on them as recorded (learning.augment.jittered_velocities); 0 leaves them as recorded
+    velocity_jitter: float = 0.0
 
 
 def _tune_kfs(scenes, n_future):
@@ -85,6 +88,22 @@ def _noise_prior(scenes, n_future, fallback):
         kfs.append(tuple(c if c is not None else per[min(done, key=lambda i: abs(i - k))] if done else fallback[j]
                          for k, c in enumerate(per)))
     return NoisePrior(levels, tuple(kfs))
+
+
+def _jittered(scenes, sigma, seed):
+    """``scenes`` with its clean windows' history velocities jittered (a tracked window's
+    velocities are its tracker's already); the validation windows stay as recorded."""
+    from particlepred.learning.augment import jittered_velocities
+    from particlepred.scenes.dataset import SceneSet, pos_std
+
+    if not (np.isfinite(sigma) and 0.0 <= sigma <= 10.0):
+        raise ValueError(f"velocity_jitter must be in [0, 10] m/s, got {sigma!r}")
+    clean = (pos_std(scenes, "ego") == 0) & (pos_std(scenes, "pred") == 0)
+    out = {k: np.array(v) for k, v in scenes.arrays.items()}
+    jit = jittered_velocities(scenes.take(clean), sigma, np.random.default_rng([seed, 1]))
+    for role in ("ego", "pred"):
+        out[f"{role}_v"][clean] = jit.arrays[f"{role}_v"]
+    return SceneSet(out, scenes.meta)
 
 
 FRAME_FAILURE_SCALES = 30.0  # a residual this many robust scales from its median is a frame failure
@@ -149,6 +168,8 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
 
         linear = fit_linear_prior(train_scenes, noise, F)
     kw = dict(noise=noise, max_curvature=k_max, hist_velocity=hv, linear=linear)
+    if config.velocity_jitter:
+        train_scenes = _jittered(train_scenes, config.velocity_jitter, config.seed)
     tr = build_batch(train_scenes, routeset, kf, config.frames, **kw)
     va = build_batch(val_scenes, routeset, kf, config.frames, **kw)
     tr, dropped = frame_failures_dropped(tr)
