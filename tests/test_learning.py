@@ -125,7 +125,7 @@ def test_corrupt_or_mismatched_model_files(tiny, tmp_path):
         CVAEPredictor.load(folder)
 
 
-@pytest.mark.parametrize("folder, steps", [(SHIPPED_1S, 5), (SHIPPED_3S, 15)])
+@pytest.mark.parametrize("folder, steps", [(SHIPPED_1S, 5), (SHIPPED_3S, 15), (models_dir() / "cvae-ft-1s-robust", 5)])
 def test_shipped_models_load_and_sample(folder, steps, embedded, ft_routes):
     pred = CVAEPredictor.load(folder)
     assert pred.n_future == steps and pred.meta["train_files"][-1] == "vehicle_tracks_027"
@@ -376,14 +376,13 @@ def test_the_prior_turn_bound_round_trips_and_bounds_only_the_prior(tiny, tmp_pa
     assert n_moved > 0  # the recording holds states the bound binds
 
 
-def test_the_shipped_defaults_decode_on_a_linear_prior_and_the_references_on_the_plain_kf():
-    for name in ("cvae-ft-1s", "cvae-ft-3s"):
-        cfg = json.loads((models_dir() / name / "config.json").read_text())
-        assert "linear_prior" in cfg and "prior_max_curvature" not in cfg
-        assert CVAEPredictor.load(models_dir() / name).linear_prior is not None
+def test_the_shipped_defaults_bound_their_prior_turn_and_the_references_do_not():
+    from particlepred.kinematics import MAX_CURVATURE
+
+    for name in ("cvae-ft-1s", "cvae-ft-3s", "cvae-ft-1s-robust"):
+        assert json.loads((models_dir() / name / "config.json").read_text())["prior_max_curvature"] == MAX_CURVATURE
     for name in ("cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
-        cfg = json.loads((models_dir() / name / "config.json").read_text())
-        assert "prior_max_curvature" not in cfg and "linear_prior" not in cfg
+        assert "prior_max_curvature" not in json.loads((models_dir() / name / "config.json").read_text())
 
 
 def test_a_bounded_model_keeps_the_plain_kf_ca_baseline_and_its_null_uses_its_prior(tiny, tmp_path, embedded, ft_routes):
@@ -484,6 +483,8 @@ def test_history_velocities_are_inputs_only_when_asked_and_round_trip(embedded, 
     np.testing.assert_array_equal(pred.sample(b1, ft_routes, 3, torch.Generator().manual_seed(4))["xy"],
                                   back.sample(b2, ft_routes, 3, torch.Generator().manual_seed(4))["xy"])
     assert CVAEPredictor.load(SHIPPED_1S).hist_velocity  # the 1 s default takes them; the others do not
+    robust = CVAEPredictor.load(models_dir() / "cvae-ft-1s-robust")  # (and the 1 s default's jittered twin)
+    assert robust.hist_velocity and robust.meta["train_config"]["velocity_jitter"] == 0.1
     for name in ("cvae-ft-3s", "cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s-clean"):
         assert not CVAEPredictor.load(models_dir() / name).hist_velocity
 

@@ -16,7 +16,7 @@ from particlepred.learning.predictor import CVAEPredictor
 from particlepred.planning.costmodel import CostModel
 from particlepred.resources import data_dir, models_dir
 
-SHIPPED = ["cvae-ft-1s", "cvae-ft-1s-clean", "cvae-ft-1s-tracked", "cvae-ft-3s", "cvae-ft-3s-clean", "irl-ft",
+SHIPPED = ["cvae-ft-1s", "cvae-ft-1s-clean", "cvae-ft-1s-robust", "cvae-ft-1s-tracked", "cvae-ft-3s", "cvae-ft-3s-clean", "irl-ft",
            "irl-ft-3s", "refpaths", "regime-ft"]
 
 

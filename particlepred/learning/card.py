@@ -108,6 +108,10 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         *(["- inputs also hold each vehicle's reported velocity at every history point, in the frame of its "
            "last velocity (`hist_velocity`, `velocity_history` in `particlepred/learning/features.py`)"]
           if predictor.hist_velocity else []),
+        *([f"- the clean training windows' history velocities carried N(0, {jit:g}²) m/s of noise "
+           "(`--velocity-jitter`, `jittered_velocities` in `particlepred/learning/augment.py`), so the model does "
+           "not lean on how the recordings smoothed velocities and positions together"]
+          if (jit := meta.get("train_config", {}).get("velocity_jitter", 0.0)) else []),
         f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
         "",
         "Reproduce:",
