@@ -64,7 +64,7 @@ def test_the_fit_is_exact_on_motion_linear_in_the_history(embedded):
         np.testing.assert_allclose(got, truth, atol=1e-6)
         assert np.abs(kf_prior(va, j, 5, None, NOISE)[0] - truth).max() > 0.1
         np.testing.assert_allclose(lp.predict(va, j, 3, level), truth[:, :3], atol=1e-6)
-    with pytest.raises(ValueError, match="fitted for 5 steps"):
+    with pytest.raises(ParticlepredError, match="fitted for 5 steps"):
         lp.predict(va, 0, 6, level)
 
 
@@ -170,6 +170,7 @@ def test_a_linear_prior_without_tracked_levels_is_refused_before_it_trains(embed
     (lambda lp: {**lp, "ridge": 1}, "fields 'weights' and 'used'"),
     (lambda lp: {"weights": lp["weights"], "used": [True]}, "used must list 2"),
     (lambda lp: {"weights": lp["weights"], "used": [0, 1]}, "used must list 2"),
+    (lambda lp: {"weights": lp["weights"], "used": [True, True]}, "true at the tracked levels"),
     (lambda lp: {"weights": np.full(np.shape(lp["weights"]), np.nan).tolist(), "used": lp["used"]}, "finite numbers"),
     (lambda lp: {"weights": np.full(np.shape(lp["weights"]), 1e300).tolist(), "used": lp["used"]}, "finite numbers"),
     (lambda lp: {"weights": np.full(np.shape(lp["weights"]), "1.5").tolist(), "used": lp["used"]}, "finite numbers"),

@@ -144,6 +144,17 @@ def jittered_velocities(scenes, sigma_mps, rng):
     default's ego error at 1 s goes from 0.108 to 0.234 m when the velocities are
     ``numpy.gradient`` of the positions. Training on jittered velocities takes that reliance away.
 
+    Parameters
+    ----------
+    scenes : SceneSet
+    sigma_mps : float
+        The noise's standard deviation, m/s (>= 0).
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    SceneSet
+
     Examples
     --------
     >>> import numpy as np

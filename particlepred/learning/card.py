@@ -111,7 +111,8 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         *([f"- the clean training windows' history velocities carried N(0, {jit:g}²) m/s of noise "
            "(`--velocity-jitter`, `jittered_velocities` in `particlepred/learning/augment.py`), so the model does "
            "not lean on how the recordings smoothed velocities and positions together"]
-          if (jit := meta.get("train_config", {}).get("velocity_jitter", 0.0)) else []),
+          if isinstance(jit := meta.get("train_config", {}).get("velocity_jitter", 0.0), (int, float)) and jit > 0
+          else []),
         f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
         "",
         "Reproduce:",

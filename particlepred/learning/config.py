@@ -66,11 +66,12 @@ CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "hor
                          "frame_failures_dropped", "linear_prior", *META_TYPES})
 
 
-def _checked_linear_prior(obj, where, n_levels, n_future, n_hist):
-    """The ``linear_prior`` of a model: per level a use flag, and finite weights of shape
-    (2 roles, levels, design, 2 F), numbers only."""
+def _checked_linear_prior(obj, where, levels, n_future, n_hist):
+    """The ``linear_prior`` of a model: per level a use flag (true exactly at the tracked levels,
+    std > 0), and finite weights of shape (2 roles, levels, design, 2 F), numbers only."""
     from particlepred.learning.linear_prior import n_design
 
+    n_levels = None if levels is None else len(levels)
     if n_levels is None:
         raise DataError(f"{where}: a linear prior maps tracked levels: the model needs a noise_prior")
     if not (isinstance(obj, dict) and set(obj) == {"weights", "used"}):
@@ -78,6 +79,8 @@ def _checked_linear_prior(obj, where, n_levels, n_future, n_hist):
     used = obj["used"]
     if not (isinstance(used, list) and len(used) == n_levels and all(isinstance(u, bool) for u in used)):
         raise DataError(f"{where}: used must list {n_levels} true/false flags, one per level")
+    if used != [float(v) > 0 for v in levels]:
+        raise DataError(f"{where}: used must be true at the tracked levels (std > 0) only: the clean level keeps its KF")
     want = (2, n_levels, n_design(n_hist), 2 * n_future)
     try:
         w = np.asarray(obj["weights"], dtype=object)
@@ -153,11 +156,12 @@ def read_config(cpath):
             raise DataError(f"{cpath}: kf dt must be one step for both filters, got {[k.dt for k in kf]}")
         n_levels = _checked_noise_prior(cfg["noise_prior"], f"{cpath}: noise_prior", step) \
             if cfg.get("noise_prior") is not None else None
+        levels = cfg["noise_prior"]["pos_std"] if n_levels is not None else None
         _checked_meta(cfg, cvae["n_future"], cpath, step)
         if cfg.get("linear_prior") is not None:
             from particlepred.learning.features import N_HIST
 
-            _checked_linear_prior(cfg["linear_prior"], f"{cpath}: linear_prior", n_levels, cvae["n_future"], N_HIST)
+            _checked_linear_prior(cfg["linear_prior"], f"{cpath}: linear_prior", levels, cvae["n_future"], N_HIST)
         from particlepred.learning.features import n_inputs
 
         hv = bool(cfg.get("hist_velocity", False))

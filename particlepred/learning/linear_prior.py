@@ -15,8 +15,8 @@ tracker of four times less or more process noise than the one it was fitted behi
 
 The clean level (the recordings' own smoothed tracks, reported std 0) keeps its KF. There, a
 free linear map learns the recordings' post-processing rather than the motion: the same fit
-misses the pred by 0.055 m at 1 s on the recordings, and by 3.9 m once their velocities carry
-5 cm/s of noise (the KF: 0.247 m either way).
+misses the pred by 0.055 m at 1 s on the recordings, and by 3.7 m once their velocities carry
+5 cm/s of noise, where the KF misses by 0.247 m (``benchmarks/linear_prior_sensitivity.py``).
 
 Inputs, per window and role, in the frame of the last reported velocity
 (:func:`~particlepred.geometry.heading.velocity_heading`): the history's positions relative to
@@ -110,6 +110,7 @@ class LinearPrior:
 
     @property
     def n_future(self):
+        """Steps the maps were fitted for (F)."""
         return self.weights.shape[-1] // 2
 
     def predict(self, scenes, j, n_future, level):
@@ -128,13 +129,28 @@ class LinearPrior:
         -------
         ndarray, shape (W, n_future, 2)
             NaN for the windows of a level the map is not used at.
+
+        Raises
+        ------
+        ParticlepredError
+            For more steps than the fit's, or histories of another length.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from particlepred.resources import embedded_scenes
+        >>> _, sc = embedded_scenes()
+        >>> lp = LinearPrior(np.zeros((2, 2, n_design(sc.n_hist), 10)), (False, True))
+        >>> out = lp.predict(sc, 0, 5, np.ones(sc.n_windows, int))  # a zero map: every window stays put
+        >>> bool(np.allclose(out, sc.pred_xy[:, sc.n_hist - 1 : sc.n_hist]))
+        True
         """
         if n_future > self.n_future:
-            raise ValueError(f"the linear prior was fitted for {self.n_future} steps, asked for {n_future}")
+            raise ParticlepredError(f"the linear prior was fitted for {self.n_future} steps, asked for {n_future}")
         X, R, now = design(scenes, ("pred", "ego")[j])
         if X.shape[1] != self.weights.shape[2]:
-            raise ValueError(f"the linear prior reads histories of {(self.weights.shape[2] + 2) // 4} points, "
-                             f"got {scenes.n_hist}")
+            raise ParticlepredError(f"the linear prior reads histories of {(self.weights.shape[2] + 2) // 4} points, "
+                                    f"got {scenes.n_hist}")
         level = np.asarray(level, dtype=np.int64)
         local = np.full((len(X), 2 * self.n_future), np.nan)
         for lv in np.unique(level):  # one weight matrix per level, never one per window
@@ -145,16 +161,30 @@ class LinearPrior:
         return np.einsum("wji,wtj->wti", R, local) + now[:, None]
 
     def as_dict(self):
+        """The JSON form a model's ``config.json`` holds (``linear_prior``)."""
         return {"weights": self.weights.tolist(), "used": list(self.used)}
 
     @classmethod
     def from_dict(cls, obj):
+        """The inverse of :meth:`as_dict` (the loader checks the object first:
+        :mod:`particlepred.learning.config`)."""
         return cls(np.asarray(obj["weights"], dtype=np.float64), tuple(bool(u) for u in obj["used"]))
 
 
 def fit_linear_prior(scenes, noise, n_future):
-    """Fit a :class:`LinearPrior` on the training windows ``scenes`` (their first ``n_future``
-    future steps), per role and per tracked level of ``noise`` (a NoisePrior).
+    """Fit a :class:`LinearPrior` on training windows, per role and per tracked level.
+
+    Parameters
+    ----------
+    scenes : SceneSet
+        Training windows with at least ``n_future`` future steps, clean and tracked.
+    noise : NoisePrior
+        The levels (the model's own); its clean level is never mapped.
+    n_future : int
+
+    Returns
+    -------
+    LinearPrior
 
     Windows with a missing value are left out. A tracked level a role has fewer than
     :data:`MIN_WINDOWS` windows of takes the nearest fitted tracked level. The fit is the
@@ -165,6 +195,20 @@ def fit_linear_prior(scenes, noise, n_future):
     ------
     ParticlepredError
         Without a noise prior, or where no tracked level has enough windows for a role.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from particlepred.kinematics import KFConfig
+    >>> from particlepred.learning.augment import tracked_histories
+    >>> from particlepred.learning.features import NoisePrior
+    >>> from particlepred.resources import embedded_scenes
+    >>> _, sc = embedded_scenes()
+    >>> many = sc.take(np.tile(np.arange(sc.n_windows), 3))
+    >>> tracked = tracked_histories(many, 0.1, np.random.default_rng(0), exact=True)
+    >>> noise = NoisePrior((0.0, 0.09), ((KFConfig(),) * 2, (KFConfig(),) * 2))
+    >>> fit_linear_prior(tracked, noise, 5).used
+    (False, True)
     """
     from particlepred.scenes.dataset import pos_std
 

@@ -91,18 +91,19 @@ def _noise_prior(scenes, n_future, fallback):
 
 
 def _jittered(scenes, sigma, seed):
-    """``scenes`` with its clean windows' history velocities jittered (a tracked window's
-    velocities are its tracker's already); the validation windows stay as recorded."""
+    """``scenes`` with every clean history's velocities jittered, role by role (a tracked copy can
+    hold one role tracked and the other clean; a tracked history's velocities are its tracker's
+    already); the validation windows are not passed here and stay as recorded."""
     from particlepred.learning.augment import jittered_velocities
     from particlepred.scenes.dataset import SceneSet, pos_std
 
     if not (np.isfinite(sigma) and 0.0 <= sigma <= 10.0):
         raise ValueError(f"velocity_jitter must be in [0, 10] m/s, got {sigma!r}")
-    clean = (pos_std(scenes, "ego") == 0) & (pos_std(scenes, "pred") == 0)
-    out = {k: np.array(v) for k, v in scenes.arrays.items()}
-    jit = jittered_velocities(scenes.take(clean), sigma, np.random.default_rng([seed, 1]))
+    jit = jittered_velocities(scenes, sigma, np.random.default_rng([seed, 1]))
+    out = dict(scenes.arrays)
     for role in ("ego", "pred"):
-        out[f"{role}_v"][clean] = jit.arrays[f"{role}_v"]
+        clean = pos_std(scenes, role) == 0
+        out[f"{role}_v"] = np.where(clean[:, None, None], jit.arrays[f"{role}_v"], scenes.arrays[f"{role}_v"])
     return SceneSet(out, scenes.meta)
 
 
