@@ -27,18 +27,25 @@ import numpy as np
 
 
 def _parts(sc, role, rng, vnoise=0.0, pnoise=0.0, grad=False):
-    from particlepred.geometry.heading import velocity_heading
+    """The linear prior's own design rows (:func:`~particlepred.learning.linear_prior.design`) of
+    ``role``'s histories, perturbed as asked, split into positions and velocities, with the 1 s
+    targets in the same frame."""
+    from particlepred.learning.features import _rot
+    from particlepred.learning.linear_prior import design
+    from particlepred.scenes.dataset import SceneSet
 
-    a, H = sc.arrays, sc.n_hist
-    xy = a[f"{role}_xy"][:, :H] + (rng.normal(0, pnoise, a[f"{role}_xy"][:, :H].shape) if pnoise else 0.0)
-    v = np.gradient(xy, 0.2, axis=1) if grad else a[f"{role}_v"][:, :H] + (rng.normal(0, vnoise, xy.shape) if vnoise else 0.0)
-    h = velocity_heading(v[:, -1], a[f"{role}_psi"][:, H - 1])
-    c, s = np.cos(h), np.sin(h)
-    R = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], 1)
-    rel = np.einsum("wij,wtj->wti", R, xy[:, :-1] - xy[:, -1:]).reshape(len(xy), -1)
-    vel = np.einsum("wij,wtj->wti", R, v).reshape(len(xy), -1)
-    Y = np.einsum("wij,wtj->wti", R, a[f"{role}_xy"][:, H : H + 5] - xy[:, -1:]).reshape(len(xy), -1)
-    return rel, vel, Y, R, xy, v
+    a, H = {k: np.array(v) for k, v in sc.arrays.items()}, sc.n_hist
+    xy = a[f"{role}_xy"][:, :H]
+    if pnoise:
+        xy += rng.normal(0, pnoise, xy.shape)
+    if grad:
+        a[f"{role}_v"][:, :H] = np.gradient(xy, 0.2, axis=1)
+    elif vnoise:
+        a[f"{role}_v"][:, :H] += rng.normal(0, vnoise, xy.shape)
+    X, h, now = design(SceneSet(a, sc.meta), role)
+    Y = _rot(sc.arrays[f"{role}_xy"][:, H : H + 5] - now[:, None], h[:, None]).reshape(len(X), -1)
+    n_pos = 2 * (H - 1)
+    return X[:, :n_pos], X[:, n_pos:], Y, h, xy, a[f"{role}_v"][:, :H]
 
 
 def _fit(rel, vel, Y, use_vel=True, sig_v=0.0, sig_p=0.0):
@@ -50,10 +57,12 @@ def _fit(rel, vel, Y, use_vel=True, sig_v=0.0, sig_p=0.0):
     return np.linalg.solve(X.T @ X + np.diag(reg) + 1e-9 * np.eye(X.shape[1]), X.T @ Y)
 
 
-def _rmse(W, rel, vel, R, xy, fut, use_vel=True):
+def _rmse(W, rel, vel, h, xy, fut, use_vel=True):
+    from particlepred.learning.features import _rot
+
     X = np.concatenate([rel, vel], 1) if use_vel else rel
     last = (X @ W).reshape(len(X), 5, 2)[:, -1]
-    pred = np.einsum("wji,wj->wi", R, last) + xy[:, -1]
+    pred = _rot(last, -h) + xy[:, -1]
     return float(np.sqrt(np.mean(np.sum((pred - fut) ** 2, -1))))
 
 
@@ -86,8 +95,8 @@ def main(argv=None):
             row = {}
             for cond, ckw in (("as recorded", {}), ("velocities + N(0, 5 cm/s)", dict(vnoise=0.05)),
                               ("gradient velocities", dict(grad=True)), ("positions + N(0, 1 cm)", dict(pnoise=0.01))):
-                r2, v2, _, R, xy, _ = _parts(va, role, np.random.default_rng(1), **ckw)
-                row[cond] = round(_rmse(W, r2, v2, R, xy, fut, uv), 3)
+                r2, v2, _, h, xy, _ = _parts(va, role, np.random.default_rng(1), **ckw)
+                row[cond] = round(_rmse(W, r2, v2, h, xy, fut, uv), 3)
             cases[name] = row
         print(f"{role}, clean, RMSE at 1 s (m):", cases)
         augment.ACCEL_VAR = 2.0
@@ -99,9 +108,9 @@ def main(argv=None):
         for av, vn in ((2.0, 0.0), (0.5, 0.0), (8.0, 0.0), (2.0, 0.1)):
             augment.ACCEL_VAR = av
             vat = augment.tracked_histories(va, 0.1, np.random.default_rng(0), exact=True)
-            r2, v2, _, R, xy, vv = _parts(vat, role, np.random.default_rng(5), vnoise=vn)
+            r2, v2, _, h, xy, vv = _parts(vat, role, np.random.default_rng(5), vnoise=vn)
             k = kf_ca(xy, vv[:, 0], 5, kf)[:, -1]
-            row[f"tracker accel var {av:g}, +{vn:g} m/s"] = (round(_rmse(W, r2, v2, R, xy, fut), 3),
+            row[f"tracker accel var {av:g}, +{vn:g} m/s"] = (round(_rmse(W, r2, v2, h, xy, fut), 3),
                                                               round(float(np.sqrt(np.mean(np.sum((k - fut) ** 2, -1)))), 3))
         augment.ACCEL_VAR = 2.0
         print(f"{role}, 10 cm tracker, (map, KF-CA q {kf.q:g} r {kf.r:g}) RMSE at 1 s (m):", row)

@@ -15,7 +15,7 @@ def cmd_train(args):
     from particlepred.evaluation.evaluate import entrance_mask
     from particlepred.io import scenario_paths, select_files
     from particlepred.learning.card import write_card
-    from particlepred.learning.train import TrainConfig, train_cvae
+    from particlepred.learning.train import MAX_VELOCITY_JITTER, TrainConfig, train_cvae
 
     rs = _load_routes(args)
     _check_entrance(rs, args.exclude_entrance)
@@ -31,8 +31,8 @@ def cmd_train(args):
         raise ParticlepredError("no training recordings left after the validation split")
     if args.copies > 1 and not args.tracker_noise:
         raise ParticlepredError("--copies repeats the clean and the tracked windows: add --tracker-noise")
-    if not (np.isfinite(args.velocity_jitter) and 0 <= args.velocity_jitter <= 10):
-        raise ParticlepredError(f"--velocity-jitter must be in [0, 10] m/s, got {args.velocity_jitter}")
+    if not (np.isfinite(args.velocity_jitter) and 0 <= args.velocity_jitter <= MAX_VELOCITY_JITTER):
+        raise ParticlepredError(f"--velocity-jitter must be in [0, {MAX_VELOCITY_JITTER:g}] m/s, got {args.velocity_jitter}")
     if args.linear_prior and not args.noise_aware:
         raise ParticlepredError("--linear-prior maps tracked histories, one map per tracker level: add --noise-aware")
     if args.noise_aware and not args.tracker_noise:
@@ -54,7 +54,6 @@ def cmd_train(args):
         # --copies repeats both in training, each tracked copy with its own noise
         rng = np.random.default_rng(args.seed)
         tr = SceneSet.concat([part for _ in range(args.copies) for part in (tr, tracked_histories(tr, args.tracker_noise, rng))])
-
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
                       noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature,

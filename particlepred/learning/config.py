@@ -71,9 +71,9 @@ def _checked_linear_prior(obj, where, levels, n_future, n_hist):
     std > 0), and finite weights of shape (2 roles, levels, design, 2 F), numbers only."""
     from particlepred.learning.linear_prior import n_design
 
-    n_levels = None if levels is None else len(levels)
-    if n_levels is None:
+    if levels is None:
         raise DataError(f"{where}: a linear prior maps tracked levels: the model needs a noise_prior")
+    n_levels = len(levels)
     if not (isinstance(obj, dict) and set(obj) == {"weights", "used"}):
         raise DataError(f"{where}: expected an object with the fields 'weights' and 'used'")
     used = obj["used"]

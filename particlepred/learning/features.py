@@ -208,12 +208,12 @@ def kf_prior(scenes, j, n_future, kf, noise=None, max_curvature=None, linear=Non
         return kf_ca(xy, v0, n_future, kf[j], max_curvature), None
     level = noise.index(pos_std(scenes, role))
     prior = np.zeros((len(xy), n_future, 2))
-    for lv in np.unique(level):
+    mapped = np.zeros(len(xy), bool) if linear is None else np.asarray(linear.used)[level]
+    if mapped.any():  # one call: the map groups its windows by level itself
+        prior[mapped] = linear.predict(scenes, j, n_future, level)[mapped]
+    for lv in np.unique(level[~mapped]):
         m = level == lv
-        if linear is not None and linear.used[lv]:
-            prior[m] = linear.predict(scenes if m.all() else scenes.take(m), j, n_future, level[m])
-        else:
-            prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv], max_curvature)
+        prior[m] = kf_ca(xy[m], v0[m], n_future, noise.kf[j][lv], max_curvature)
     return prior, level
 
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from particlepred.errors import ParticlepredError
 from particlepred.geometry.heading import velocity_heading
+from particlepred.learning.features import _rot
 
 MIN_WINDOWS = 500  # a tracked level with fewer training windows for a role takes the nearest fitted level
 
@@ -59,8 +60,8 @@ def design(scenes, role):
     -------
     X : ndarray, shape (W, D)
         :func:`n_design` columns per window.
-    R : ndarray, shape (W, 2, 2)
-        Each window's rotation world → local.
+    heading : ndarray, shape (W,)
+        Each window's local frame: the direction of its last reported velocity.
     now : ndarray, shape (W, 2)
         The current positions, which map a prediction back.
 
@@ -68,20 +69,17 @@ def design(scenes, role):
     --------
     >>> from particlepred.resources import embedded_scenes
     >>> _, sc = embedded_scenes()
-    >>> X, R, now = design(sc, "pred")
+    >>> X, heading, now = design(sc, "pred")
     >>> X.shape[1] == n_design(sc.n_hist)
     True
     """
     a, H = scenes.arrays, scenes.n_hist
     xy, v, psi = a[f"{role}_xy"][:, :H], a[f"{role}_v"][:, :H], a[f"{role}_psi"][:, :H]
     h = velocity_heading(v[:, -1], psi[:, -1])
-    c, s = np.cos(h), np.sin(h)
-    R = np.empty((len(xy), 2, 2))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, s, -s, c
     now = xy[:, -1]
-    rel = np.einsum("wij,wtj->wti", R, xy[:, :-1] - now[:, None])
-    vel = np.einsum("wij,wtj->wti", R, v)
-    return np.concatenate([rel.reshape(len(xy), -1), vel.reshape(len(xy), -1)], 1), R, now
+    rel = _rot(xy[:, :-1] - now[:, None], h[:, None])
+    vel = _rot(v, h[:, None])  # = features.velocity_history(v, psi[:, -1]), its heading computed once
+    return np.concatenate([rel.reshape(len(xy), -1), vel.reshape(len(xy), -1)], 1), h, now
 
 
 @dataclass(frozen=True)
@@ -147,7 +145,7 @@ class LinearPrior:
         """
         if n_future > self.n_future:
             raise ParticlepredError(f"the linear prior was fitted for {self.n_future} steps, asked for {n_future}")
-        X, R, now = design(scenes, ("pred", "ego")[j])
+        X, h, now = design(scenes, ("pred", "ego")[j])
         if X.shape[1] != self.weights.shape[2]:
             raise ParticlepredError(f"the linear prior reads histories of {(self.weights.shape[2] + 2) // 4} points, "
                                     f"got {scenes.n_hist}")
@@ -158,7 +156,7 @@ class LinearPrior:
                 m = level == lv
                 local[m] = X[m] @ self.weights[j, lv]
         local = local.reshape(len(X), -1, 2)[:, :n_future]
-        return np.einsum("wji,wtj->wti", R, local) + now[:, None]
+        return _rot(local, -h[:, None]) + now[:, None]  # back to x, y
 
     def as_dict(self):
         """The JSON form a model's ``config.json`` holds (``linear_prior``)."""
@@ -220,8 +218,8 @@ def fit_linear_prior(scenes, noise, n_future):
     used = tuple(float(s) > 0 for s in noise.pos_std)
     out = np.zeros((2, L, D, 2 * n_future))
     for j, role in enumerate(("pred", "ego")):
-        X, R, now = design(scenes, role)
-        Y = np.einsum("wij,wtj->wti", R, a[f"{role}_xy"][:, H : H + n_future] - now[:, None]).reshape(len(X), -1)
+        X, h, now = design(scenes, role)
+        Y = _rot(a[f"{role}_xy"][:, H : H + n_future] - now[:, None], h[:, None]).reshape(len(X), -1)
         ok = np.isfinite(X).all(1) & np.isfinite(Y).all(1)
         level = noise.index(pos_std(scenes, role))
         fitted = []

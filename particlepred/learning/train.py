@@ -90,6 +90,9 @@ def _noise_prior(scenes, n_future, fallback):
     return NoisePrior(levels, tuple(kfs))
 
 
+MAX_VELOCITY_JITTER = 10.0  # m/s: more is no longer a velocity's noise
+
+
 def _jittered(scenes, sigma, seed):
     """``scenes`` with every clean history's velocities jittered, role by role (a tracked copy can
     hold one role tracked and the other clean; a tracked history's velocities are its tracker's
@@ -97,8 +100,6 @@ def _jittered(scenes, sigma, seed):
     from particlepred.learning.augment import jittered_velocities
     from particlepred.scenes.dataset import SceneSet, pos_std
 
-    if not (np.isfinite(sigma) and 0.0 <= sigma <= 10.0):
-        raise ValueError(f"velocity_jitter must be in [0, 10] m/s, got {sigma!r}")
     jit = jittered_velocities(scenes, sigma, np.random.default_rng([seed, 1]))
     out = dict(scenes.arrays)
     for role in ("ego", "pred"):
@@ -153,6 +154,9 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     history : dict
         Per-epoch train and validation losses, the best epoch and the wall time.
     """
+    if not (np.isfinite(config.velocity_jitter) and 0.0 <= config.velocity_jitter <= MAX_VELOCITY_JITTER):
+        # refused before the KFs are tuned, not minutes later where the jitter is applied
+        raise ValueError(f"velocity_jitter must be in [0, {MAX_VELOCITY_JITTER:g}] m/s, got {config.velocity_jitter!r}")
     torch.manual_seed(config.seed)
     H = train_scenes.n_hist
     F = train_scenes.arrays["ego_xy"].shape[1] - H
