@@ -14,7 +14,7 @@ import sys
 from particlepred.cli.common import MAX_PARTICLES, MAX_SEED, _data_args, _engine_args, _float_in, _int_at_least, _png
 from particlepred.cli.data import cmd_demo, cmd_refpaths, cmd_scenes
 from particlepred.cli.filtering import cmd_fit_regime, cmd_stream
-from particlepred.cli.models import cmd_calibrate, cmd_evaluate, cmd_fit_irl, cmd_train
+from particlepred.cli.models import cmd_calibrate, cmd_ensemble, cmd_evaluate, cmd_fit_irl, cmd_train
 from particlepred.errors import ParticlepredError
 from particlepred.resources import models_dir
 from particlepred.smc.regime import MIN_SWITCH_RATE
@@ -53,6 +53,12 @@ def build_parser():
     p.add_argument("--routes", help="route set (default: models/refpaths/<scenario>.npz)")
     p.add_argument("--exclude-entrance", type=int, help="leave out windows whose ego enters from this lanelet")
     p.add_argument("--seed", type=_int_at_least(0, MAX_SEED), default=0)
+    p.add_argument("--data-seed", type=_int_at_least(0, MAX_SEED),
+                   help="the seed of the data's random draws (the tracked copies, the velocity jitter; default --seed): "
+                        "models with one --data-seed and other --seed differ in initialisation and minibatch order only")
+    p.add_argument("--kf-from", metavar="MODEL",
+                   help="take the prior KFs (and the noise prior) of this trained model instead of tuning them: "
+                        "ensemble members trained on other draws of the data then share one prior")
     p.add_argument("--epochs", type=_int_at_least(1), default=400)
     p.add_argument("--beta", type=_float_in(0.0, 1e3), default=0.1, help="KL weight, in [0, 1000]")
     p.add_argument("--no-surr", action="store_true", help="ignore the surrounding vehicles")
@@ -75,6 +81,12 @@ def build_parser():
                         "velocities, fitted per role and tracker level on the training windows, instead of their KF")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("ensemble", help="combine CVAEs of one prior (train --kf-from) into one equal-weight "
+                                        "mixture; calibrate it afterwards")
+    p.add_argument("--members", nargs="+", required=True, metavar="MODEL", help="two or more CVAE model folders")
+    p.add_argument("--out", required=True, help="the ensemble's model folder")
+    p.set_defaults(func=cmd_ensemble)
 
     p = sub.add_parser("calibrate", help="fit the CVAE's spread on validation recordings (writes calibration.json)")
     _data_args(p, files_required=True)

@@ -87,7 +87,7 @@ def _check_torch_free(args, given):
         from particlepred._integrity import verify_sha256
         from particlepred.errors import DataError
         from particlepred.learning.calibration import Calibration
-        from particlepred.learning.config import check_weights, read_config
+        from particlepred.learning.config import check_weights, n_members, read_config
 
         if not os.path.isdir(given["model"]):
             raise ParticlepredError(f"{given['model']}: no such model")
@@ -98,7 +98,7 @@ def _check_torch_free(args, given):
         cfg, cvae, kf, n_levels, digest = read_config(cpath)
         if digest is not None:
             verify_sha256(wpath, digest, cpath)
-        check_weights(wpath, cpath, cvae, n_levels)
+        check_weights(wpath, cpath, cvae, n_levels, n_members(cfg))
         Calibration.load(given["model"], cvae["n_future"])
         pred = SimpleNamespace(n_future=cvae["n_future"], kf=kf, meta=cfg)
         horizon = getattr(args, "horizon", None)

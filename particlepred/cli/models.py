@@ -38,6 +38,19 @@ def cmd_train(args):
     if args.noise_aware and not args.tracker_noise:
         raise ParticlepredError("--noise-aware needs tracked windows to tune on: add --tracker-noise")
     n_future = int(round(args.horizon / 0.2))
+    prior_from = None
+    if args.kf_from:
+        from particlepred.learning.predictor import CVAEPredictor
+
+        prior_from = CVAEPredictor.load(args.kf_from)
+        if prior_from.n_future != n_future:
+            raise ParticlepredError(f"--kf-from {args.kf_from}: it predicts {prior_from.n_future * 0.2:g} s, not {args.horizon:g} s")
+        if (prior_from.noise_prior is not None) != bool(args.noise_aware):
+            raise ParticlepredError(f"--kf-from {args.kf_from}: " + ("it has a noise prior: add --noise-aware" if not args.noise_aware
+                                                                   else "it has no noise prior: drop --noise-aware"))
+        if args.linear_prior or prior_from.linear_prior is not None:
+            raise ParticlepredError("--kf-from takes KFs; a linear prior is fitted on the data: use one or the other")
+    data_seed = args.seed if args.data_seed is None else args.data_seed
     tr, va = _scenes_for(files, rs, n_future), _scenes_for(val, rs, n_future)
     if args.exclude_entrance is not None:
         tr = tr.take(~entrance_mask(tr, rs, args.exclude_entrance))
@@ -52,14 +65,14 @@ def cmd_train(args):
 
         # the clean windows plus a copy as a noisy tracker would deliver them, in both splits;
         # --copies repeats both in training, each tracked copy with its own noise
-        rng = np.random.default_rng(args.seed)
+        rng = np.random.default_rng(data_seed)
         tr = SceneSet.concat([part for _ in range(args.copies) for part in (tr, tracked_histories(tr, args.tracker_noise, rng))])
         va = SceneSet.concat([va, tracked_histories(va, args.tracker_noise, rng)])
     cfg = TrainConfig(seed=args.seed, epochs=args.epochs, use_surr=not args.no_surr, beta=args.beta,
                       noise_aware=args.noise_aware, prior_max_curvature=args.prior_max_curvature,
                       hist_velocity=args.hist_velocity, linear_prior=args.linear_prior,
-                      velocity_jitter=args.velocity_jitter)
-    pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet)
+                      velocity_jitter=args.velocity_jitter, data_seed=data_seed)
+    pred, hist = train_cvae(tr, va, rs, cfg, progress=not args.quiet, prior_from=prior_from)
     pred.meta.update(
         scenario=args.scenario, horizon_s=args.horizon, routeset=os.path.basename(str(args.routes or "")) or
         f"{args.scenario}.npz", train_files=[os.path.basename(f)[:-4] for f in files],
@@ -74,6 +87,23 @@ def cmd_train(args):
         write_card(tmp, pred, name=os.path.basename(os.path.normpath(args.out)))
     print(f"trained {hist['epochs_run']} epochs in {hist['seconds']:.0f} s (best {hist['best_epoch']}), "
           f"{tr.n_windows} train / {va.n_windows} val windows -> {args.out}")
+
+
+def cmd_ensemble(args):
+    """Combine trained members into one model folder (uncalibrated: run ``calibrate`` on it)."""
+    from particlepred._interrupt import staged_dir
+    from particlepred.learning.card import write_card
+    from particlepred.learning.ensemble import MAX_MEMBERS, combine
+    from particlepred.learning.predictor import CVAEPredictor
+
+    if not 2 <= len(args.members) <= MAX_MEMBERS:
+        raise ParticlepredError(f"--members: an ensemble takes 2 to {MAX_MEMBERS} models, got {len(args.members)}")
+    preds = [CVAEPredictor.load(m) for m in args.members]
+    pred = combine(preds, names=args.members, command="particlepred " + " ".join(args.argv))
+    with staged_dir(args.out) as tmp:  # the model folder appears whole, or not at all
+        pred.save(tmp)
+        write_card(tmp, pred, name=os.path.basename(os.path.normpath(args.out)))
+    print(f"an ensemble of {len(preds)} -> {args.out} (uncalibrated: particlepred calibrate --model {args.out} ...)")
 
 
 def cmd_calibrate(args):

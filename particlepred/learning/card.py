@@ -71,6 +71,7 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
     meta = predictor.meta
     c = predictor.model.config
     h = meta.get("history", {})
+    members = meta.get("members") or []
     lines = [
         f"# {name or os.path.basename(os.path.normpath(folder))} — model card",
         "",
@@ -113,13 +114,17 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
            "not lean on how the recordings smoothed velocities and positions together"]
           if isinstance(jit := meta.get("train_config", {}).get("velocity_jitter", 0.0), (int, float)) and jit > 0
           else []),
-        f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
-        "",
-        "Reproduce:",
-        "",
-        "```bash",
-        f"{meta.get('command')}",
-        "```",
+        *([f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
+           "", "Reproduce:", "", "```bash", f"{meta.get('command')}", "```"] if not members else
+          [f"- an ensemble of {len(members)} CVAEs of this recipe, sampled as one equal-weight mixture (member k "
+           "decodes its block of each window's samples; `CVAEEnsemble` in `particlepred/learning/cvae.py`); each "
+           "member was trained alone on its own draws of the tracked copies (`--seed`), all on one prior "
+           "(`--kf-from`), and keeps its own input and residual scales:",
+           *(f"  - member {k}: {m.get('history', {}).get('epochs_run')} epochs, best "
+             f"{m.get('history', {}).get('best_epoch')}, {m.get('history', {}).get('seconds', 0):.0f} s on this "
+             f"2-core CPU" for k, m in enumerate(members)),
+           "", "Reproduce (each member, then the ensemble):", "", "```bash",
+           *(m.get("command", "") for m in members), f"{meta.get('command')}", "```"]),
     ]
     cal = predictor.calibration
     if cal is not None:

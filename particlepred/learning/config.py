@@ -63,7 +63,13 @@ def _checked_noise_prior(obj, where, step=STEP_S):
 # every top-level field a config may hold: the architecture, the priors and the training record
 CONFIG_KEYS = frozenset({"format", DIGEST_KEY, "cvae", "kf", "noise_prior", "horizon_s", "n_train_windows",
                          "n_val_windows", "exclude_entrance", "tracker_noise_m", "prior_max_curvature", "hist_velocity",
-                         "frame_failures_dropped", "linear_prior", *META_TYPES})
+                         "frame_failures_dropped", "linear_prior", "members", *META_TYPES})
+MAX_MEMBERS = 16  # an ensemble's members: each costs a condition pass and its weights
+
+
+def n_members(cfg):
+    """How many CVAEs a (checked) config holds: its ``members`` list's length, 1 without one."""
+    return len(cfg["members"]) if cfg.get("members") is not None else 1
 
 
 def _checked_linear_prior(obj, where, levels, n_future, n_hist):
@@ -127,6 +133,16 @@ def _checked_meta(cfg, n_future, cpath, step=STEP_S):
     if ff is not None and not (isinstance(ff, dict) and set(ff) <= {"train", "val"}
                                and all(is_int(v, 0, 10**9) for v in ff.values())):
         raise DataError(f"{cpath}: frame_failures_dropped must be {{\"train\": n, \"val\": n}} (counts), got {ff!r}")
+    mem = cfg.get("members")
+    if mem is not None:
+        if not (isinstance(mem, list) and 2 <= len(mem) <= MAX_MEMBERS):
+            raise DataError(f"{cpath}: members must list 2 to {MAX_MEMBERS} ensemble members, got {mem!r:.80}")
+        for i, m in enumerate(mem):
+            if not (isinstance(m, dict) and set(m) <= {"command", "train_config", "history", "folder"}
+                    and all(isinstance(m.get(k, {}), dict) for k in ("train_config", "history"))
+                    and all(isinstance(m.get(k, ""), str) for k in ("command", "folder"))):
+                raise DataError(f"{cpath}: members[{i}] must be an object of command, folder (strings), "
+                                "train_config and history (objects)")
     k = cfg.get("prior_max_curvature")
     if k is not None and not (is_number(k, 0.0, 10.0) and k > 0):
         raise DataError(f"{cpath}: prior_max_curvature must be a curvature in (0, 10] 1/m or null, got {k!r}")
@@ -214,10 +230,11 @@ class _Unpickler(pickle.Unpickler):
         return pid[1].name, str(pid[2])
 
 
-def expected_shapes(cvae):
+def expected_shapes(cvae, members=1):
     """The state dict's entry shapes of :class:`~particlepred.learning.cvae.CVAE` for the
     ``cvae`` fields of a config (mirrors its layers; ``tests/test_learning.py`` checks that
-    the two agree)."""
+    the two agree); with ``members`` > 1 those of a
+    :class:`~particlepred.learning.cvae.CVAEEnsemble` (each member's under ``members.k.``)."""
     n_y = 2 * cvae["n_future"] * 2
 
     def mlp(name, sizes, dropout=0.0):
@@ -230,13 +247,16 @@ def expected_shapes(cvae):
 
     h, z = cvae["hidden"], cvae["z_dim"]
     cond_in = cvae["n_x"] + (cvae["surr_hidden"] if cvae["use_surr"] else 0)
-    return {**mlp("surr_net", [cvae["n_surr_feat"], cvae["surr_hidden"], cvae["surr_hidden"]]),
-            **mlp("cond", [cond_in, h, h], cvae["dropout"]),
-            **mlp("posterior", [h + n_y, h, 2 * z]),
-            **mlp("decoder", [h + z, h, h, n_y], cvae["dropout"])}
+    one = {**mlp("surr_net", [cvae["n_surr_feat"], cvae["surr_hidden"], cvae["surr_hidden"]]),
+           **mlp("cond", [cond_in, h, h], cvae["dropout"]),
+           **mlp("posterior", [h + n_y, h, 2 * z]),
+           **mlp("decoder", [h + z, h, h, n_y], cvae["dropout"])}
+    if members == 1:
+        return one
+    return {f"members.{k}.{name}": shape for k in range(members) for name, shape in one.items()}
 
 
-def check_weights(wpath, cpath, cvae, n_levels):
+def check_weights(wpath, cpath, cvae, n_levels, members=1):
     """``weights.pt`` against its config, without torch: the same checks and the same one-line
     messages as :meth:`~particlepred.learning.predictor.CVAEPredictor.load`."""
     try:
@@ -265,14 +285,14 @@ def check_weights(wpath, cpath, cvae, n_levels):
         raise
     except Exception as exc:
         raise DataError(f"{wpath}: corrupt model weights ({type(exc).__name__})") from None
-    check_state(arrays, wpath, cpath, cvae, n_levels)
+    check_state(arrays, wpath, cpath, cvae, n_levels, members)
 
 
-def check_state(arrays, wpath, cpath, cvae, n_levels):
+def check_state(arrays, wpath, cpath, cvae, n_levels, members=1):
     """A model's state (entry name -> numpy array) against its config: the entries, their shapes,
     finiteness and the normalisation, each problem one DataError line naming ``wpath``. Both
     the torch-free :func:`check_weights` and :meth:`CVAEPredictor.load` run it."""
-    want = expected_shapes(cvae)
+    want = expected_shapes(cvae, members)
     got = {k[6:]: a.shape for k, a in arrays.items() if k.startswith("model.")}
     if got != want or any(k not in arrays for k in ("x_mean", "x_std", "y_std")):
         diff = sorted(set(want) ^ set(got)) or sorted(k for k in want if want[k] != got.get(k)) or ["x_mean/x_std/y_std"]
@@ -286,6 +306,7 @@ def check_state(arrays, wpath, cpath, cvae, n_levels):
     x_mean, x_std, y_std = arrays["x_mean"], arrays["x_std"], arrays["y_std"]
     if not ((x_std > 0).all() and (y_std > 0).all()):
         raise DataError(f"{wpath}: the normalisation scales must be > 0")
-    if x_mean.shape != (cvae["n_x"],) or x_std.shape != (cvae["n_x"],) or y_std.shape[-3:] != (2, cvae["n_future"], 2) or \
-            y_std.shape[:-3] != (() if n_levels is None else (n_levels,)):
+    lead = () if members == 1 else (members,)  # an ensemble's: one per member
+    if x_mean.shape != lead + (cvae["n_x"],) or x_std.shape != lead + (cvae["n_x"],) or \
+            y_std.shape[-3:] != (2, cvae["n_future"], 2) or y_std.shape[:-3] != lead + (() if n_levels is None else (n_levels,)):
         raise DataError(f"{wpath}: normalisation does not match {cpath}")

@@ -103,3 +103,62 @@ class CVAE(nn.Module):
         h = self.condition(x, surr, mask)
         z = torch.randn((h.shape[0], n, self.config.z_dim), generator=generator, dtype=h.dtype)
         return self.decode(h[:, None].expand(-1, n, -1), z)
+
+
+def member_blocks(n, k):
+    """The sample ranges of an ensemble's ``k`` members among ``n`` samples: member i draws
+    ``[cut[i], cut[i + 1])``, ``cut[i] = i n // k``."""
+    return [i * n // k for i in range(k + 1)]
+
+
+class CVAEEnsemble(nn.Module):
+    """K CVAEs of one architecture, sampled as one equal-weight mixture.
+
+    Members are trained alone, each on its own draws of the training data, on one prior
+    (``particlepred train --seed S --kf-from MODEL``); :meth:`sample` gives member k the
+    contiguous block of samples ``[k n // K, (k + 1) n // K)`` (:func:`member_blocks`). A mixture
+    of independently trained networks averages out part of each one's own error (a deep
+    ensemble, Lakshminarayanan et al., NeurIPS 2017); its cost is K condition passes, while the
+    decoder still decodes n samples in all.
+
+    Each member reads its own normalisation of the inputs: ``x`` is the K members' inputs side
+    by side, (B, K n_x) (:meth:`~particlepred.learning.predictor.CVAEPredictor.tensors`), and
+    each member's residuals are in its own units (the predictor scales each block back).
+    It has the interface the predictor and the filters use (``config``, :meth:`condition`,
+    :meth:`decode`, :meth:`sample`), and no loss.
+
+    Examples
+    --------
+    >>> cfg = CVAEConfig(n_x=20, n_future=5)
+    >>> ens = CVAEEnsemble([CVAE(cfg), CVAE(cfg)]).eval()
+    >>> x, surr, mask = torch.zeros(3, 2 * 20), torch.zeros(3, 6, 10), torch.zeros(3, 6, dtype=torch.bool)
+    >>> ens.sample(x, surr, mask, 5, torch.Generator().manual_seed(0)).shape
+    torch.Size([3, 5, 2, 5, 2])
+    """
+
+    def __init__(self, members):
+        super().__init__()
+        members = list(members)
+        if len(members) < 2 or any(m.config != members[0].config for m in members):
+            raise ValueError("an ensemble needs two or more CVAEs of one config")
+        self.config = members[0].config
+        self.members = nn.ModuleList(members)
+
+    def condition(self, x, surr, mask):
+        """(B, members x n_x), (B, K, S), (B, K) -> (B, members x hidden): each member's
+        conditioning of its own inputs, side by side."""
+        n_x = self.config.n_x
+        return torch.cat([m.condition(x[:, k * n_x:(k + 1) * n_x], surr, mask) for k, m in enumerate(self.members)],
+                         dim=-1)
+
+    def decode(self, h, z):
+        """(B, n, members x hidden), (B, n, z_dim) -> (B, n, 2, F, 2): member k decodes the
+        samples ``[k n // K, (k + 1) n // K)`` from its own part of ``h``."""
+        if z.dim() != 3:
+            raise ValueError("an ensemble decodes (windows, samples, z_dim) latents")
+        K, H = len(self.members), self.config.hidden
+        cut = member_blocks(z.shape[1], K)
+        return torch.cat([m.decode(h[:, cut[k]:cut[k + 1], k * H:(k + 1) * H], z[:, cut[k]:cut[k + 1]])
+                          for k, m in enumerate(self.members)], dim=1)
+
+    sample = CVAE.sample

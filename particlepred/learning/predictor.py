@@ -21,8 +21,8 @@ from particlepred._atomic import atomic_path
 from particlepred._integrity import sha256_file, verify_sha256
 from particlepred.errors import DataError
 from particlepred.learning.calibration import Calibration
-from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, check_state, read_config
-from particlepred.learning.cvae import CVAE, CVAEConfig
+from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, check_state, n_members, read_config
+from particlepred.learning.cvae import CVAE, CVAEConfig, CVAEEnsemble, member_blocks
 from particlepred.learning.features import ROLES, NoisePrior, build_batch, kf_prior
 
 
@@ -37,6 +37,8 @@ class CVAEPredictor:
     y_std : ndarray (2, F, 2) or (L, 2, F, 2)
         Residual scale per role, step and coordinate (per uncertainty level of the model's
         :class:`~particlepred.learning.features.NoisePrior`, where it has one).
+        With an ensemble (:class:`~particlepred.learning.cvae.CVAEEnsemble`) of K members, each
+        of the three has a leading K axis: member k's own.
     kf : (KFConfig, KFConfig)
         Prior / baseline KF of (pred, ego), tuned on training windows.
     meta : dict
@@ -58,8 +60,18 @@ class CVAEPredictor:
     """Normalised inputs are clipped here: a window unlike any in training (a rare route, a
     heading flipped at standstill) must not send the decoder into extrapolation."""
 
+    @property
+    def n_members(self):
+        """1 for a CVAE, K for an ensemble of K."""
+        return len(self.model.members) if isinstance(self.model, CVAEEnsemble) else 1
+
     def tensors(self, batch):
-        z = np.clip((batch.x - self.x_mean) / self.x_std, -self.X_CLIP, self.X_CLIP)
+        """The network's inputs: (x normalised, (B, n_x), or each member's side by side, (B, K n_x);
+        surroundings; their mask)."""
+        if self.n_members == 1:
+            z = np.clip((batch.x - self.x_mean) / self.x_std, -self.X_CLIP, self.X_CLIP)
+        else:
+            z = np.clip((batch.x[:, None] - self.x_mean) / self.x_std, -self.X_CLIP, self.X_CLIP).reshape(len(batch.x), -1)
         x = torch.as_tensor(z, dtype=torch.float32)
         return x, torch.as_tensor(batch.surr, dtype=torch.float32), torch.as_tensor(batch.surr_mask)
 
@@ -97,12 +109,26 @@ class CVAEPredictor:
         return kf_prior(scenes, j, n_future or self.n_future, self.kf, self.noise_prior, self.prior_max_curvature,
                         self.linear_prior)[0]
 
-    def y_scale(self, batch):
-        """The residual scale of each window (W, 2, F, 2)."""
+    def y_scale(self, batch, y_std=None):
+        """The residual scale of each window (W, 2, F, 2) (of a single CVAE, or of the member
+        whose ``y_std`` is given)."""
+        y_std = self.y_std if y_std is None else y_std
         W = len(batch.x)
-        if self.y_std.ndim == 3:
-            return np.broadcast_to(self.y_std, (W,) + self.y_std.shape)
-        return np.stack([self.y_std[batch.levels[:, j], j] for j in range(len(ROLES))], 1)
+        if y_std.ndim == 3:
+            return np.broadcast_to(y_std, (W,) + y_std.shape)
+        return np.stack([y_std[batch.levels[:, j], j] for j in range(len(ROLES))], 1)
+
+    def _residuals(self, batch, raw):
+        """The network's normalised residuals (W, n, 2, F, 2) in metres: an ensemble's block by
+        block, each in its member's units."""
+        K = self.n_members
+        if K == 1:
+            return raw.double().numpy() * self.y_scale(batch)[:, None]
+        raw = raw.double().numpy().copy()  # scaled in place below: never the caller's tensor
+        cut = member_blocks(raw.shape[1], K)
+        for k in range(K):
+            raw[:, cut[k]:cut[k + 1]] *= self.y_scale(batch, self.y_std[k])[:, None]
+        return raw
 
     def _parsed(self, key, parse):
         """``meta[key]`` parsed by ``parse``, once per config object, not once per step; None
@@ -148,7 +174,7 @@ class CVAEPredictor:
         """What :meth:`sample` returns, from the network's normalised residuals ``raw``
         (W, n, 2, F, 2), a torch tensor: for a caller that draws each window's latents itself
         and decodes them in one pass (:mod:`particlepred.smc.multipair`)."""
-        res = raw.double().numpy() * self.y_scale(batch)[:, None]
+        res = self._residuals(batch, raw)
         sd = batch.prior_sd[:, None] + res
         if calibrated and self.calibration is not None:
             sd = self.calibration.apply(sd)
@@ -214,8 +240,9 @@ class CVAEPredictor:
         odd = [k for k, v in state.items() if not (isinstance(v, torch.Tensor) and v.is_floating_point())]
         if odd:
             raise DataError(f"{wpath}: {odd[0]!r} is not a floating-point tensor")
-        check_state({k: v.double().numpy() for k, v in state.items()}, wpath, cpath, cvae, n_levels)
-        model = CVAE(config)
+        members = n_members(cfg)
+        check_state({k: v.double().numpy() for k, v in state.items()}, wpath, cpath, cvae, n_levels, members)
+        model = CVAE(config) if members == 1 else CVAEEnsemble([CVAE(config) for _ in range(members)])
         model.load_state_dict({k[6:]: v for k, v in state.items() if k.startswith("model.")})  # shapes checked above
         x_mean, x_std, y_std = (state[k].double().numpy() for k in ("x_mean", "x_std", "y_std"))
         meta = {k: v for k, v in cfg.items() if k not in ("format", DIGEST_KEY, "cvae", "kf")}

@@ -49,6 +49,9 @@ class TrainConfig:
     # m/s: N(0, this^2) on the clean training windows' history velocities, after the KFs are tuned
     # on them as recorded (learning.augment.jittered_velocities); 0 leaves them as recorded
     velocity_jitter: float = 0.0
+    # the seed of the velocity jitter's draws (the CLI's tracked copies take it too); None: ``seed``.
+    # Two models of one data_seed and other seeds differ in initialisation and minibatch order only
+    data_seed: int | None = None
 
 
 def _tune_kfs(scenes, n_future):
@@ -145,8 +148,13 @@ def frame_failures_dropped(batch, like=None):
     return batch.take(np.flatnonzero(~bad)), int(bad.sum())
 
 
-def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progress=True, max_seconds=None):
+def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progress=True, max_seconds=None, prior_from=None):
     """Fit a CVAE on ``train_scenes``, stopping early on ``val_scenes`` (other recordings).
+
+    ``prior_from``, a trained :class:`~particlepred.learning.predictor.CVAEPredictor`, gives its
+    prior KFs and noise prior instead of tuning them on ``train_scenes``: an ensemble member
+    trained on other draws of the data (``particlepred train --kf-from``) then decodes on the
+    same prior as the others, and the members share one batch of inputs.
 
     Returns
     -------
@@ -160,8 +168,15 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
     torch.manual_seed(config.seed)
     H = train_scenes.n_hist
     F = train_scenes.arrays["ego_xy"].shape[1] - H
-    kf = _tune_kfs(train_scenes, F)
-    noise = _noise_prior(train_scenes, F, kf) if config.noise_aware else None
+    if prior_from is not None:
+        if (prior_from.noise_prior is not None) != bool(config.noise_aware) or prior_from.linear_prior is not None \
+                or prior_from.n_future != F:
+            raise ValueError("prior_from must be a model of this horizon with a noise prior exactly when noise_aware, "
+                             "and no linear prior")
+        kf, noise = tuple(prior_from.kf), prior_from.noise_prior
+    else:
+        kf = _tune_kfs(train_scenes, F)
+        noise = _noise_prior(train_scenes, F, kf) if config.noise_aware else None
     # The frames of inference (routes from the 1 s history), not the driven routes: the
     # network then learns to absorb the route posterior's mistakes instead of meeting them
     # for the first time at test time.
@@ -174,7 +189,8 @@ def train_cvae(train_scenes, val_scenes, routeset, config=TrainConfig(), progres
         linear = fit_linear_prior(train_scenes, noise, F)
     kw = dict(noise=noise, max_curvature=k_max, hist_velocity=hv, linear=linear)
     if config.velocity_jitter:
-        train_scenes = _jittered(train_scenes, config.velocity_jitter, config.seed)
+        train_scenes = _jittered(train_scenes, config.velocity_jitter,
+                                 config.seed if config.data_seed is None else config.data_seed)
     tr = build_batch(train_scenes, routeset, kf, config.frames, **kw)
     va = build_batch(val_scenes, routeset, kf, config.frames, **kw)
     tr, dropped = frame_failures_dropped(tr)
