@@ -86,7 +86,9 @@ def test_a_folder_round_trips_and_samples_as_the_mixture(tmp_path):
 
 def test_members_of_another_recipe_are_refused_in_one_line():
     a = CVAEPredictor.load(models_dir() / "cvae-ft-1s-clean")
-    with pytest.raises(DataError, match=r"cvae-ft-1s: its architecture do not match .*--kf-from cvae-ft-1s-clean"):
+    with pytest.raises(DataError, match=r"robust: its architecture do not match .*--kf-from cvae-ft-1s-clean"):
+        combine([a, CVAEPredictor.load(models_dir() / "cvae-ft-1s-robust")], names=["cvae-ft-1s-clean", "robust"])
+    with pytest.raises(DataError, match="cvae-ft-1s: is an ensemble already"):  # the shipped default is one
         combine([a, CVAEPredictor.load(models_dir() / "cvae-ft-1s")], names=["cvae-ft-1s-clean", "cvae-ft-1s"])
     b = _perturbed(a, 1)
     b.kf = (b.kf[0], dataclasses.replace(b.kf[1], q=b.kf[1].q * 2))

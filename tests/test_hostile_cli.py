@@ -364,7 +364,7 @@ WEIGHTS_CASES = {
     "inf-in-a-layer": _w(lambda m: _torch_edit(m, lambda s: next(v for k, v in s.items() if k.startswith("model."))
                                                 .view(-1).__setitem__(0, INF))),
     "no-x_mean": _w(lambda m: _torch_edit(m, lambda s: s.pop("x_mean"))),
-    "x_mean-too-short": _w(lambda m: _torch_edit(m, lambda s: s.__setitem__("x_mean", s["x_mean"][:10]))),
+    "x_mean-too-short": _w(lambda m: _torch_edit(m, lambda s: s.__setitem__("x_mean", s["x_mean"][..., :10]))),
     "a-layer-missing": _w(lambda m: _torch_edit(m, lambda s: s.pop(next(k for k in s if k.startswith("model."))))),
     "an-extra-layer": _w(lambda m: _torch_edit(m, lambda s: s.__setitem__("model.extra.weight", s["x_mean"]))),
     "a-non-tensor-entry": _w(lambda m: _torch_edit(m, lambda s: s.__setitem__("note", 3))),
