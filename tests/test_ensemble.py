@@ -26,7 +26,7 @@ def _inputs(n_x=20, b=3, seed=1):
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 7])
-def test_member_k_decodes_its_block_of_the_samples(n):
+def test_member_k_decodes_every_kth_sample_from_its_kth(n):
     torch.manual_seed(0)
     cfg = CVAEConfig(n_x=20, n_future=5)
     members = [CVAE(cfg).eval() for _ in range(3)]
@@ -35,11 +35,11 @@ def test_member_k_decodes_its_block_of_the_samples(n):
     _, s, m = _inputs()
     out = ens.sample(torch.cat(xs, -1), s, m, n, torch.Generator().manual_seed(0))
     z = torch.randn((3, n, cfg.z_dim), generator=torch.Generator().manual_seed(0))
-    cut = [k * n // 3 for k in range(4)]
     with torch.no_grad():
         for k, mem in enumerate(members):
-            h = mem.condition(xs[k], s, m)[:, None].expand(-1, cut[k + 1] - cut[k], -1)
-            assert torch.equal(out[:, cut[k]:cut[k + 1]], mem.decode(h, z[:, cut[k]:cut[k + 1]]))
+            mine = list(range(k, n, 3))
+            h = mem.condition(xs[k], s, m)[:, None].expand(-1, len(mine), -1)
+            assert torch.equal(out[:, mine], mem.decode(h, z[:, mine]))
     assert out.shape == (3, n, 2, 5, 2)
 
 
@@ -74,19 +74,21 @@ def test_a_folder_round_trips_and_samples_as_the_mixture(tmp_path):
     rs, sc = embedded_scenes()
     batch = back.batch(sc.take(np.arange(4)), rs, "posterior", targets=False)
     out = back.sample(batch, rs, 10, torch.Generator().manual_seed(0), calibrated=False)
-    # the first 5 samples are a's, decoded from the first 5 latents; the last 5 b's
+    # the even samples are a's, decoded from the even latents; the odd ones b's
     z = torch.randn((4, 10, cvae["z_dim"]), generator=torch.Generator().manual_seed(0))
     for k, mem in enumerate((a, b)):
         x, surr, mask = mem.tensors(batch)  # each member's own normalisation
         with torch.no_grad():
-            raw = mem.model.decode(mem.model.condition(x, surr, mask)[:, None].expand(-1, 5, -1), z[:, 5 * k:5 * k + 5])
+            raw = mem.model.decode(mem.model.condition(x, surr, mask)[:, None].expand(-1, 5, -1), z[:, k::2])
         want = mem.futures(batch, rs, raw, calibrated=False)
-        np.testing.assert_array_equal(out["xy"][:, 5 * k:5 * k + 5], want["xy"])
+        np.testing.assert_array_equal(out["xy"][:, k::2], want["xy"])
+    with pytest.raises(ValueError, match="members'"):  # an ensemble has no one residual scale
+        back.y_scale(batch)
 
 
 def test_members_of_another_recipe_are_refused_in_one_line():
     a = CVAEPredictor.load(models_dir() / "cvae-ft-1s-clean")
-    with pytest.raises(DataError, match=r"robust: its architecture do not match .*--kf-from cvae-ft-1s-clean"):
+    with pytest.raises(DataError, match=r"robust: differs from cvae-ft-1s-clean in its architecture.*--kf-from cvae-ft-1s-clean"):
         combine([a, CVAEPredictor.load(models_dir() / "cvae-ft-1s-robust")], names=["cvae-ft-1s-clean", "robust"])
     with pytest.raises(DataError, match="cvae-ft-1s: is an ensemble already"):  # the shipped default is one
         combine([a, CVAEPredictor.load(models_dir() / "cvae-ft-1s")], names=["cvae-ft-1s-clean", "cvae-ft-1s"])
@@ -102,6 +104,20 @@ def test_members_of_another_recipe_are_refused_in_one_line():
         combine([a])
     with pytest.raises(DataError, match="ensemble already"):
         combine([a, combine([a, _perturbed(a, 2)])])
+    with pytest.raises(DataError, match="^e: is an ensemble already"):  # the first member too
+        combine([combine([a, _perturbed(a, 2)]), a], names=["e", "a"])
+    with pytest.raises(DataError, match="b: has the same weights as a"):
+        combine([a, _perturbed(a, 5), a], names=["a", "c", "b"])
+    b = _perturbed(a, 1)
+    b.meta = dict(b.meta, train_files=b.meta["train_files"] + ["vehicle_tracks_032"])
+    with pytest.raises(DataError, match="train_files"):
+        combine([a, b])
+    b = _perturbed(a, 1)
+    b.meta = dict(b.meta, train_config=dict(b.meta["train_config"], velocity_jitter=0.1))
+    with pytest.raises(DataError, match="training settings"):
+        combine([a, b])
+    b.meta = dict(b.meta, train_config=dict(a.meta["train_config"], seed=7, data_seed=7))  # seeds may differ
+    assert combine([a, b]).n_members == 2
 
 
 def test_a_damaged_ensemble_folder_is_refused(tmp_path):

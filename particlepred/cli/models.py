@@ -50,6 +50,14 @@ def cmd_train(args):
                                                                    else "it has no noise prior: drop --noise-aware"))
         if args.linear_prior or prior_from.linear_prior is not None:
             raise ParticlepredError("--kf-from takes KFs; a linear prior is fitted on the data: use one or the other")
+        # what the ensemble would refuse later, refused before minutes of training
+        for what, theirs, ours in (("scenario", prior_from.meta.get("scenario"), args.scenario),
+                                   ("--prior-max-curvature", prior_from.prior_max_curvature, args.prior_max_curvature),
+                                   ("--hist-velocity", prior_from.hist_velocity, bool(args.hist_velocity)),
+                                   ("--tracker-noise", prior_from.meta.get("tracker_noise_m", 0.0), args.tracker_noise)):
+            if theirs != ours:
+                raise ParticlepredError(f"--kf-from {args.kf_from}: its {what} is {theirs!r}, this run's {ours!r}: "
+                                        "members of an ensemble share one recipe")
     data_seed = args.seed if args.data_seed is None else args.data_seed
     tr, va = _scenes_for(files, rs, n_future), _scenes_for(val, rs, n_future)
     if args.exclude_entrance is not None:

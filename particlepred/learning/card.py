@@ -117,9 +117,10 @@ def write_card(folder, predictor, result=None, eval_command=None, name=None):
         *([f"- {h.get('epochs_run')} epochs, best {h.get('best_epoch')}, {h.get('seconds', 0):.0f} s on this 2-core CPU",
            "", "Reproduce:", "", "```bash", f"{meta.get('command')}", "```"] if not members else
           [f"- an ensemble of {len(members)} CVAEs of this recipe, sampled as one equal-weight mixture (member k "
-           "decodes its block of each window's samples; `CVAEEnsemble` in `particlepred/learning/cvae.py`); each "
-           "member was trained alone on its own draws of the tracked copies (`--seed`), all on one prior "
-           "(`--kf-from`), and keeps its own input and residual scales:",
+           "decodes every K-th of each window's samples from its k-th; `CVAEEnsemble` in "
+           "`particlepred/learning/cvae.py`); each member was trained alone with its own seed (its own draws "
+           "of the data), all on member 0's prior (`--kf-from` where a member's own tuning would differ), and "
+           "keeps its own input and residual scales:",
            *(f"  - member {k}: {m.get('history', {}).get('epochs_run')} epochs, best "
              f"{m.get('history', {}).get('best_epoch')}, {m.get('history', {}).get('seconds', 0):.0f} s on this "
              f"2-core CPU" for k, m in enumerate(members)),

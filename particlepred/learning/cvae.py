@@ -105,18 +105,19 @@ class CVAE(nn.Module):
         return self.decode(h[:, None].expand(-1, n, -1), z)
 
 
-def member_blocks(n, k):
-    """The sample ranges of an ensemble's ``k`` members among ``n`` samples: member i draws
-    ``[cut[i], cut[i + 1])``, ``cut[i] = i n // k``."""
-    return [i * n // k for i in range(k + 1)]
+def member_samples(k, n_members):
+    """The samples member ``k`` of an ensemble of ``n_members`` decodes: every ``n_members``-th
+    from ``k`` (``k::n_members``), so that any leading run of a window's samples (the first 6
+    for minADE6, the first 20 drawn) mixes the members as the whole set does."""
+    return slice(k, None, n_members)
 
 
 class CVAEEnsemble(nn.Module):
     """K CVAEs of one architecture, sampled as one equal-weight mixture.
 
     Members are trained alone, each on its own draws of the training data, on one prior
-    (``particlepred train --seed S --kf-from MODEL``); :meth:`sample` gives member k the
-    contiguous block of samples ``[k n // K, (k + 1) n // K)`` (:func:`member_blocks`). A mixture
+    (``particlepred train --seed S --kf-from MODEL``); :meth:`sample` gives member k the samples
+    ``k, k + K, k + 2K, …`` of each window (:func:`member_samples`). A mixture
     of independently trained networks averages out part of each one's own error (a deep
     ensemble, Lakshminarayanan et al., NeurIPS 2017); its cost is K condition passes, while the
     decoder still decodes n samples in all.
@@ -153,12 +154,14 @@ class CVAEEnsemble(nn.Module):
 
     def decode(self, h, z):
         """(B, n, members x hidden), (B, n, z_dim) -> (B, n, 2, F, 2): member k decodes the
-        samples ``[k n // K, (k + 1) n // K)`` from its own part of ``h``."""
+        samples ``k::K`` (:func:`member_samples`) from its own part of ``h``."""
         if z.dim() != 3:
             raise ValueError("an ensemble decodes (windows, samples, z_dim) latents")
-        K, H = len(self.members), self.config.hidden
-        cut = member_blocks(z.shape[1], K)
-        return torch.cat([m.decode(h[:, cut[k]:cut[k + 1], k * H:(k + 1) * H], z[:, cut[k]:cut[k + 1]])
-                          for k, m in enumerate(self.members)], dim=1)
+        K, H, F = len(self.members), self.config.hidden, self.config.n_future
+        out = z.new_empty((*z.shape[:2], 2, F, 2))
+        for k, m in enumerate(self.members):
+            mine = member_samples(k, K)
+            out[:, mine] = m.decode(h[:, mine, k * H:(k + 1) * H], z[:, mine])
+        return out
 
     sample = CVAE.sample

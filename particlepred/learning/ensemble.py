@@ -18,13 +18,32 @@ import numpy as np
 from particlepred.errors import DataError
 from particlepred.learning.config import MAX_MEMBERS
 
-# what a member's predictions depend on besides its weights: it must be the same in every member
+# what a member's predictions depend on besides its weights, and what its card says of its data:
+# the same in every member
 SHARED_META = ("noise_prior", "prior_max_curvature", "hist_velocity", "linear_prior", "scenario", "horizon_s",
-               "routeset", "tracker_noise_m")
+               "routeset", "tracker_noise_m", "train_files", "val_files", "exclude_entrance")
+# the training settings that may differ between members (their random draws)
+MEMBER_SEEDS = ("seed", "data_seed")
 
 
 def _same(a, b):
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def _recipe(p):
+    """A member's training settings but its seeds, unset ones at their defaults (a model saved
+    before a setting existed was trained at its default)."""
+    from dataclasses import asdict
+
+    from particlepred.learning.train import TrainConfig
+
+    cfg = {**asdict(TrainConfig()), **p.meta.get("train_config", {})}
+    return {k: v for k, v in cfg.items() if k not in MEMBER_SEEDS}
+
+
+def _same_weights(a, b):
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    return sa.keys() == sb.keys() and all(bool((sa[k] == sb[k]).all()) for k in sa)
 
 
 def combine(predictors, names=None, command=None):
@@ -36,8 +55,12 @@ def combine(predictors, names=None, command=None):
     --------
     >>> from particlepred.learning.predictor import CVAEPredictor
     >>> from particlepred.resources import models_dir
+    >>> import copy, torch
     >>> one = CVAEPredictor.load(models_dir() / "cvae-ft-1s-clean")
-    >>> ens = combine([one, one])
+    >>> two = copy.deepcopy(one)  # a stand-in for a second seed of the recipe
+    >>> with torch.no_grad():
+    ...     _ = two.model.decoder[-1].bias.add_(0.01)
+    >>> ens = combine([one, two])
     >>> len(ens.model.members), ens.meta["members"][0]["command"][:19]
     (2, 'particlepred train ')
     """
@@ -48,19 +71,22 @@ def combine(predictors, names=None, command=None):
     names = [str(n) for n in names] if names is not None else [f"member {k}" for k in range(len(preds))]
     if not 2 <= len(preds) <= MAX_MEMBERS:
         raise DataError(f"an ensemble takes 2 to {MAX_MEMBERS} models, got {len(preds)}")
-    first = preds[0]
-    for name, p in zip(names[1:], preds[1:]):
+    for name, p in zip(names, preds):
         if not isinstance(p.model, CVAE):
             raise DataError(f"{name}: is an ensemble already; combine its members")
+    first = preds[0]
+    for k, (name, p) in enumerate(zip(names[1:], preds[1:]), 1):
         diff = next((what for what, same in (
             ("architecture", p.model.config == first.model.config), ("prior KFs", tuple(p.kf) == tuple(first.kf)),
             ("residual scales' levels", p.y_std.shape == first.y_std.shape),
-            *((key, _same(p.meta.get(key), first.meta.get(key))) for key in SHARED_META)) if not same), None)
+            *((key, _same(p.meta.get(key), first.meta.get(key))) for key in SHARED_META),
+            ("training settings (other than the seeds)", _recipe(p) == _recipe(first))) if not same), None)
         if diff is not None:
-            raise DataError(f"{name}: its {diff} do not match {names[0]}'s: members must share one prior "
-                            f"(particlepred train --kf-from {names[0]})")
-    if not isinstance(first.model, CVAE):
-        raise DataError(f"{names[0]}: is an ensemble already; combine its members")
+            raise DataError(f"{name}: differs from {names[0]} in its {diff}: members are one recipe on one prior "
+                            f"(particlepred train --seed S --kf-from {names[0]})")
+        twin = next((names[j] for j in range(k) if _same_weights(p, preds[j])), None)
+        if twin is not None:
+            raise DataError(f"{name}: has the same weights as {twin}: an ensemble's members are trained apart")
     record = [{"command": p.meta.get("command", ""), "folder": name, "train_config": p.meta.get("train_config", {}),
                "history": p.meta.get("history", {})} for name, p in zip(names, preds)]
     meta = {k: v for k, v in first.meta.items() if k not in ("history",)}

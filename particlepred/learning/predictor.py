@@ -22,7 +22,7 @@ from particlepred._integrity import sha256_file, verify_sha256
 from particlepred.errors import DataError
 from particlepred.learning.calibration import Calibration
 from particlepred.learning.config import DIGEST_KEY, FORMAT, check_meta_keys, check_state, n_members, read_config
-from particlepred.learning.cvae import CVAE, CVAEConfig, CVAEEnsemble, member_blocks
+from particlepred.learning.cvae import CVAE, CVAEConfig, CVAEEnsemble, member_samples
 from particlepred.learning.features import ROLES, NoisePrior, build_batch, kf_prior
 
 
@@ -46,6 +46,9 @@ class CVAEPredictor:
     """
 
     def __init__(self, model, x_mean, x_std, y_std, kf, meta, calibration=None):
+        K = len(model.members) if isinstance(model, CVAEEnsemble) else 1
+        if K > 1 and not (len(x_mean) == len(x_std) == len(y_std) == K and np.ndim(x_mean) == 2):
+            raise ValueError(f"an ensemble of {K} needs x_mean, x_std and y_std with a leading axis of {K}")
         self.model = model.eval()
         self.x_mean, self.x_std, self.y_std = x_mean, x_std, y_std
         self.kf = tuple(kf)
@@ -110,24 +113,26 @@ class CVAEPredictor:
                         self.linear_prior)[0]
 
     def y_scale(self, batch, y_std=None):
-        """The residual scale of each window (W, 2, F, 2) (of a single CVAE, or of the member
-        whose ``y_std`` is given)."""
-        y_std = self.y_std if y_std is None else y_std
+        """The residual scale of each window (W, 2, F, 2) (of a single CVAE, or of the
+        ensemble member whose ``y_std`` is given: an ensemble has one per member)."""
+        if y_std is None:
+            if self.n_members > 1:
+                raise ValueError("an ensemble's residual scale is its members': pass y_std=predictor.y_std[k]")
+            y_std = self.y_std
         W = len(batch.x)
         if y_std.ndim == 3:
             return np.broadcast_to(y_std, (W,) + y_std.shape)
         return np.stack([y_std[batch.levels[:, j], j] for j in range(len(ROLES))], 1)
 
     def _residuals(self, batch, raw):
-        """The network's normalised residuals (W, n, 2, F, 2) in metres: an ensemble's block by
-        block, each in its member's units."""
+        """The network's normalised residuals (W, n, 2, F, 2) in metres: an ensemble's member
+        by member (:func:`~particlepred.learning.cvae.member_samples`), each in its own units."""
         K = self.n_members
         if K == 1:
             return raw.double().numpy() * self.y_scale(batch)[:, None]
         raw = raw.double().numpy().copy()  # scaled in place below: never the caller's tensor
-        cut = member_blocks(raw.shape[1], K)
         for k in range(K):
-            raw[:, cut[k]:cut[k + 1]] *= self.y_scale(batch, self.y_std[k])[:, None]
+            raw[:, member_samples(k, K)] *= self.y_scale(batch, self.y_std[k])[:, None]
         return raw
 
     def _parsed(self, key, parse):
