@@ -180,3 +180,13 @@ def test_batched_features_run_equal_in_distribution_only(frames, artifacts):
                 assert np.isfinite(a[p].pred_xy).all() and np.isfinite(a[p].weights).all()
                 # the same window's samples: within a few cm of the exact ones on average
                 assert np.abs(a[p].pred_xy.mean(0) - b[p].pred_xy.mean(0)).max() < 0.5
+
+
+def test_allow_modified_loads_the_artifacts_and_is_not_a_pair_setting(frames):
+    """``from_pretrained(allow_modified=True)`` is for loading the artifacts; it used to reach each
+    pair's PredictionFilter and raise a TypeError at the first add_pair."""
+    m = MultiPairFilter.from_pretrained(n_particles=20, seed=0, allow_modified=True).track([PAIRS[0]])
+    ref = MultiPairFilter.from_pretrained(n_particles=20, seed=0).track([PAIRS[0]])
+    for z in frames[:12]:
+        assert _same(m.update(z)[PAIRS[0]], ref.update(z)[PAIRS[0]])
+    assert "allow_modified" not in m._kw

@@ -169,3 +169,13 @@ def test_an_error_in_a_tick_stops_the_filter_and_ctrl_c_spares_the_workers(frame
 
 def _interrupt(*args):
     raise KeyboardInterrupt
+
+
+def test_from_pretrained_takes_allow_modified_for_loading_only(frames):
+    """As for MultiPairFilter: ``allow_modified`` loads the artifacts and is not passed to the
+    pairs' filters (it used to raise a TypeError at the first add_pair)."""
+    with ParallelMultiPairFilter.from_pretrained(n_particles=20, seed=0, workers=1, allow_modified=True) as par:
+        par.track([PAIRS[0]])
+        ser = MultiPairFilter.from_pretrained(n_particles=20, seed=0).track([PAIRS[0]])
+        for z in frames[:12]:
+            assert _same(par.update(z)[PAIRS[0]], ser.update(z)[PAIRS[0]])

@@ -257,11 +257,12 @@ class MultiPairFilter:
 
     @classmethod
     def from_pretrained(cls, scenario="DR_USA_Roundabout_FT", horizon=1.0, n_particles=1000, seed=0, model=None,
-                        cost=None, routes=None, batch_features=False, **kw):
+                        cost=None, routes=None, batch_features=False, allow_modified=None, **kw):
         """A multi-pair filter with the shipped artifacts (see
-        :meth:`PredictionFilter.from_pretrained <particlepred.smc.filter.PredictionFilter.from_pretrained>`)."""
+        :meth:`PredictionFilter.from_pretrained <particlepred.smc.filter.PredictionFilter.from_pretrained>`;
+        ``allow_modified`` is for loading them only, not a setting of each pair's filter)."""
         f = PredictionFilter.from_pretrained(scenario, horizon, n_particles=n_particles, model=model, cost=cost,
-                                             routes=routes, **kw)
+                                             routes=routes, allow_modified=allow_modified, **kw)
         return cls(f.predictor, f.cost_model, f.routeset, n_particles, seed, batch_features=batch_features, **kw)
 
     # -- the pairs ----------------------------------------------------------------------------

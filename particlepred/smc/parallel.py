@@ -170,11 +170,12 @@ class ParallelMultiPairFilter:
 
     @classmethod
     def from_pretrained(cls, scenario="DR_USA_Roundabout_FT", horizon=1.0, n_particles=1000, seed=0, workers=2,
-                        model=None, cost=None, routes=None, batch_features=False, **kw):
+                        model=None, cost=None, routes=None, batch_features=False, allow_modified=None, **kw):
         """A parallel multi-pair filter with the shipped artifacts (see
-        :meth:`PredictionFilter.from_pretrained <particlepred.smc.filter.PredictionFilter.from_pretrained>`)."""
+        :meth:`PredictionFilter.from_pretrained <particlepred.smc.filter.PredictionFilter.from_pretrained>`;
+        ``allow_modified`` is for loading them only)."""
         m = MultiPairFilter.from_pretrained(scenario, horizon, n_particles, seed, model, cost, routes, batch_features,
-                                            **kw)
+                                            allow_modified=allow_modified, **kw)
         return cls(m.predictor, m.cost_model, m.routeset, n_particles, seed, workers, batch_features, **kw)
 
     def _start(self, n_future, blobs, owner, status=None, flags=(), timings=None):
