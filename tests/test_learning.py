@@ -549,3 +549,17 @@ def test_velocity_jitter_moves_the_training_inputs_only_and_keeps_the_kfs_tuned_
     assert jit.meta["train_config"]["velocity_jitter"] == 0.1
     with pytest.raises(ValueError, match="velocity_jitter"):
         train_cvae(tr, va, ft_routes, dataclasses.replace(cfg, velocity_jitter=-1.0), progress=False)
+
+
+def test_a_shallow_copy_has_its_own_parsed_config_cache():
+    """copy.copy of a predictor used to share the cache of its parsed noise prior, so a copy
+    given another noise prior and the original thrashed one cache between them."""
+    import copy
+
+    a = CVAEPredictor.load(models_dir() / "cvae-ft-1s")
+    np_a = a.noise_prior
+    b = copy.copy(a)
+    assert b.noise_prior == np_a and b.noise_prior is not np_a  # parsed again, in b's own cache
+    b.meta = dict(a.meta, noise_prior=dict(a.meta["noise_prior"], pos_std=[0.0, 0.05, 0.1, 0.15, 0.2, 0.25]))
+    assert b.noise_prior.pos_std[1] == 0.05 and a.noise_prior is np_a
+    assert "_parsed_cache" in a.__dict__ and a.__dict__["_parsed_cache"] is not b.__dict__["_parsed_cache"]

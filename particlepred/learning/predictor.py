@@ -135,6 +135,13 @@ class CVAEPredictor:
             raw[:, member_samples(k, K)] *= self.y_scale(batch, self.y_std[k])[:, None]
         return raw
 
+    def __copy__(self):
+        """A shallow copy with its own parsed-config cache (:meth:`_parsed`): a copy whose
+        ``meta`` is then given other settings must not share the original's parsed ones."""
+        new = type(self).__new__(type(self))
+        new.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_parsed_cache"})
+        return new
+
     def _parsed(self, key, parse):
         """``meta[key]`` parsed by ``parse``, once per config object, not once per step; None
         where the model has no such key."""
