@@ -64,7 +64,7 @@ def combine(predictors, names=None, command=None):
     >>> len(ens.model.members), ens.meta["members"][0]["command"][:19]
     (2, 'particlepred train ')
     """
-    from particlepred.learning.cvae import CVAE, CVAEEnsemble
+    from particlepred.learning.cvae import CVAEEnsemble
     from particlepred.learning.predictor import CVAEPredictor
 
     preds = list(predictors)
@@ -72,7 +72,7 @@ def combine(predictors, names=None, command=None):
     if not 2 <= len(preds) <= MAX_MEMBERS:
         raise DataError(f"an ensemble takes 2 to {MAX_MEMBERS} models, got {len(preds)}")
     for name, p in zip(names, preds):
-        if not isinstance(p.model, CVAE):
+        if p.n_members > 1:
             raise DataError(f"{name}: is an ensemble already; combine its members")
     first = preds[0]
     for k, (name, p) in enumerate(zip(names[1:], preds[1:]), 1):

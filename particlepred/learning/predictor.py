@@ -46,10 +46,10 @@ class CVAEPredictor:
     """
 
     def __init__(self, model, x_mean, x_std, y_std, kf, meta, calibration=None):
-        K = len(model.members) if isinstance(model, CVAEEnsemble) else 1
+        self.model = model.eval()
+        K = self.n_members
         if K > 1 and not (len(x_mean) == len(x_std) == len(y_std) == K and np.ndim(x_mean) == 2):
             raise ValueError(f"an ensemble of {K} needs x_mean, x_std and y_std with a leading axis of {K}")
-        self.model = model.eval()
         self.x_mean, self.x_std, self.y_std = x_mean, x_std, y_std
         self.kf = tuple(kf)
         self.meta = dict(meta)
