@@ -339,6 +339,43 @@ def test_regime_evidence_moves_the_mode_geometrically_and_the_propensity_slowly(
         RegimePosterior(rho0=1.0)
 
 
+def test_regime_grid_holds_its_prior_mean_even_where_an_end_cell_holds_the_mass():
+    """Each cell's rho is the Beta's mean within it: the grid's prior mean is rho0 (cell centres
+    gave 0.0064 for the fitted 0.002 with a + b = 20, whose first cell holds 95 % of the mass)."""
+    import pickle
+
+    from particlepred.smc.regime import RegimePosterior
+
+    for rho0, conc in ((0.002, 20.0), (0.02, 0.5), (0.98, 0.5), (0.3, 5.0), (0.5, 2.0)):
+        post = RegimePosterior(rho0=rho0, switch_rate=0.5, concentration=conc)
+        assert post.mean == pytest.approx(rho0, rel=1e-9)
+        assert post.p_rational_now == pytest.approx(rho0, rel=1e-9)  # the first mode is drawn from it
+        lo, hi = post.edges[:-1], post.edges[1:]
+        assert ((post.rho >= lo) & (post.rho <= hi)).all() and np.allclose(np.diff(post.edges), 1 / len(post.rho))
+    post = RegimePosterior(rho0=0.002, switch_rate=0.5, concentration=20.0)
+    assert post.rho[0] < 0.1 * post.edges[1]  # far below the first cell's centre
+    # before any observation the interval is the Beta's own (each cell's mass spread as the
+    # prior spreads it); with all the mass in the first cell it stays inside that cell
+    from scipy.special import betainc, betaincinv
+
+    a, b = 0.002 * 20.0, 0.998 * 20.0
+    assert post.credible_interval() == pytest.approx((betaincinv(a, b, 0.05), betaincinv(a, b, 0.95)), rel=1e-6)
+    post.p = np.zeros_like(post.p)
+    post.p[0] = 0.5
+    lo, hi = post.credible_interval()
+    c1 = betainc(a, b, post.edges[1])
+    assert (lo, hi) == pytest.approx((betaincinv(a, b, 0.05 * c1), betaincinv(a, b, 0.95 * c1)), rel=1e-6)
+    assert 0 <= lo < post.rho[0] < hi <= post.edges[1]
+    # a posterior pickled before the cells kept their edges and prior (equal cells, centres as rho)
+    old = pickle.loads(pickle.dumps(post))
+    del old.__dict__["_edges"], old.__dict__["_beta"]
+    np.testing.assert_allclose(old.edges, post.edges)
+    assert old.credible_interval() == pytest.approx((0.05 * post.edges[1], 0.95 * post.edges[1]))
+    # a uniform prior's cells are their centres
+    flat = RegimePosterior(rho0=0.5, switch_rate=0.5, concentration=2.0, n_grid=10)
+    np.testing.assert_allclose(flat.rho, (np.arange(10) + 0.5) / 10, atol=1e-12)
+
+
 def test_fit_regime_recovers_the_switching_rate_and_the_propensity():
     """Streams simulated from the regime model itself: a driver with propensity rho redraws its
     mode with probability eps per step; each observation's log-likelihood ratio is +-2 (noisy)

@@ -31,6 +31,12 @@ class GridSummary:
     ``marginal`` property (G,) are all it needs."""
 
     @property
+    def edges(self):
+        """The cells' edges (G + 1,): the midpoints between the ``rho`` (a grid of equal cells
+        with ``rho`` at their centres); a grid whose ``rho`` are not its centres sets its own."""
+        return np.concatenate([[0.0], 0.5 * (self.rho[1:] + self.rho[:-1]), [1.0]])
+
+    @property
     def mean(self):
         """Posterior mean of ρ."""
         return float(np.sum(self.rho * self.marginal))
@@ -53,7 +59,7 @@ class GridSummary:
         (0.005, 0.095)
         """
         p = np.asarray(self.marginal, dtype=np.float64)
-        edges = np.concatenate([[0.0], 0.5 * (self.rho[1:] + self.rho[:-1]), [1.0]])
+        edges = self.edges
         cdf = np.concatenate([[0.0], np.cumsum(p) / p.sum()])
         out = []
         for q in ((1 - mass) / 2, 1 - (1 - mass) / 2):

@@ -18,9 +18,14 @@ ones: there the CVAE's density is in-sample). Why the old mixture posterior craw
 the posterior multiplies by (1 − ρ) each step and its mean falls as 1/(k + 2).
 
 The prior on ρ is a Beta with mean ρ₀ and ``concentration`` a + b (2 with ρ₀ = 0.5 is uniform),
-each grid cell given its Beta mass; the first mode is drawn from it. The cells' centres stand for
-their ρ, so where a or b < 1 puts most mass in the end cell the grid's prior mean is biased
-toward that cell's centre (0.0144 on a 101-point grid for ρ₀ = 0.01).
+each of the grid's equal cells given its Beta mass; the first mode is drawn from it. Each cell's
+ρ (``rho``) is the prior's mean within that cell, so the grid's prior mean is ρ₀ exactly. Cell
+centres would bias it wherever a or b < 1 puts most of the mass in an end cell: the fitted
+ρ₀ = 0.002 with a + b = 20 puts 95 % of it in [0, 0.0099], whose centre, 0.00495, is 14 times
+that cell's mean, 0.00035, and the grid's prior mean would be 0.0064 (the stops before stop 26
+did that). Within a cell the posterior keeps the prior's shape (the likelihood is read at the
+cell's ρ), and :meth:`RegimePosterior.credible_interval` reads its quantiles with that shape:
+before any observation they are the Beta's own.
 """
 
 from __future__ import annotations
@@ -37,6 +42,36 @@ from particlepred.smc.ratio import GridSummary
 # propensity ρ = 0.5 is followed after about 5.3 nats of evidence (a few steps at 1–2 nats a
 # step), and to one of ρ = 0.002 (the 1 s fit) only after about 10.8.
 MIN_SWITCH_RATE = 0.05
+
+
+def beta_cells(rho0, concentration, edges):
+    """Each cell's ρ and prior mass under the Beta of mean ``rho0`` and a + b = ``concentration``
+    on cells with these ``edges``: the ρ is the Beta's mean within the cell, E[ρ | cell] =
+    ρ₀ · ΔI(a + 1, b) / ΔI(a, b) (I the regularised incomplete beta function), clipped to the
+    cell; a cell whose mass is below 1e-12 (its CDF difference lost to rounding) takes its
+    centre.
+
+    Examples
+    --------
+    >>> rho, mass = beta_cells(0.002, 20.0, np.linspace(0.0, 1.0, 102))
+    >>> round(float(mass[0]), 4), round(float(rho[0]), 5), round(float(rho @ mass / mass.sum()), 6)
+    (0.9503, 0.00035, 0.002)
+    >>> rho, _ = beta_cells(0.5, 2.0, np.linspace(0.0, 1.0, 11))  # uniform: the centres
+    >>> rho.round(6).tolist()[:3]
+    [0.05, 0.15, 0.25]
+    """
+    # the regularised incomplete beta function is the Beta's CDF: scipy.special's, the same
+    # values as scipy.stats.beta.cdf without importing scipy.stats (~0.8 s at a cold start)
+    from scipy.special import betainc
+
+    a, b = rho0 * concentration, (1 - rho0) * concentration
+    edges = np.asarray(edges, dtype=np.float64)
+    mass = np.diff(betainc(a, b, edges))
+    first = rho0 * np.diff(betainc(a + 1.0, b, edges))  # E[ρ; cell], as a / (a + b) = ρ₀
+    centre = 0.5 * (edges[1:] + edges[:-1])
+    ok = mass > 1e-12
+    rho = np.where(ok, np.clip(first / np.where(ok, mass, 1.0), edges[:-1], edges[1:]), centre)
+    return rho, mass
 
 
 class RegimePosterior(GridSummary):
@@ -85,15 +120,11 @@ class RegimePosterior(GridSummary):
             raise ValueError("concentration and dt must be > 0")
         self.rho0, self.switch_rate, self.dt = float(rho0), float(switch_rate), float(dt)
         self.concentration, self.forgetting, self.r_max, self.min_share = concentration, forgetting, r_max, min_share
-        self.rho = (np.arange(n_grid) + 0.5) / n_grid
         # each cell's prior mass from the Beta's CDF: its density is infinite at 0 or 1 when
         # a or b < 1, which a density read at the cell centres would miss
-        edges = np.linspace(0.0, 1.0, n_grid + 1)
-        # the Beta's CDF is the regularised incomplete beta function: scipy.special's, the same
-        # values as scipy.stats.beta.cdf without importing scipy.stats (~0.8 s at a cold start)
-        from scipy.special import betainc
-
-        prior = np.diff(betainc(rho0 * concentration, (1 - rho0) * concentration, edges))
+        self._edges = np.linspace(0.0, 1.0, n_grid + 1)
+        self.rho, prior = beta_cells(rho0, concentration, self._edges)
+        self._beta = (rho0 * concentration, (1 - rho0) * concentration)
         self.prior_rho = prior / prior.sum()
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
         self.reset()
@@ -105,6 +136,47 @@ class RegimePosterior(GridSummary):
         pick = lambda v, key: settings[key] if v is None else v  # noqa: E731
         return cls(pick(rho0, "rho0"), pick(switch_rate, "switch_rate"),
                    concentration=pick(concentration, "concentration"), **kw)
+
+    @property
+    def edges(self):
+        """The grid's equal cells' edges (G + 1,); ``rho`` holds each cell's prior mean, not its centre."""
+        edges = self.__dict__.get("_edges")  # a posterior pickled before stop 26 has none: its cells were equal
+        return np.linspace(0.0, 1.0, len(self.rho) + 1) if edges is None else edges
+
+    def credible_interval(self, mass=0.9):
+        """Equal-tailed interval of the propensity's posterior, each cell's mass spread over the
+        cell as the prior spreads its own (the Beta's CDF within the cell), so that before any
+        observation it is the Beta's own interval; a cell the prior gives under 1e-12 of its
+        mass is spread uniformly.
+
+        Examples
+        --------
+        >>> from scipy.special import betaincinv
+        >>> post = RegimePosterior(rho0=0.01, switch_rate=0.5, concentration=20.0)
+        >>> lo, hi = post.credible_interval()
+        >>> bool(np.isclose(lo, betaincinv(0.2, 19.8, 0.05))), bool(np.isclose(hi, betaincinv(0.2, 19.8, 0.95)))
+        (True, True)
+        """
+        beta = self.__dict__.get("_beta")
+        if beta is None:  # a posterior pickled before stop 26: its cells' mass spread uniformly
+            return super().credible_interval(mass)
+        from scipy.special import betainc, betaincinv
+
+        a, b = beta
+        p = np.asarray(self.marginal, dtype=np.float64)
+        cdf = np.concatenate([[0.0], np.cumsum(p) / p.sum()])
+        edges = self.edges
+        out = []
+        for q in ((1 - mass) / 2, 1 - (1 - mass) / 2):
+            k = min(max(int(np.searchsorted(cdf, q, side="left")), 1), len(p))  # the cell where the CDF reaches q
+            frac = (q - cdf[k - 1]) / (cdf[k] - cdf[k - 1]) if cdf[k] > cdf[k - 1] else 0.0
+            lo, hi = betainc(a, b, edges[k - 1]), betainc(a, b, edges[k])
+            if hi - lo > 1e-12:
+                x = float(np.clip(betaincinv(a, b, lo + frac * (hi - lo)), edges[k - 1], edges[k]))
+            else:
+                x = float(edges[k - 1] + frac * (edges[k] - edges[k - 1]))
+            out.append(round(x, 12))
+        return out[0], out[1]
 
     @property
     def eps(self):
