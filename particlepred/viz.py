@@ -240,7 +240,7 @@ def plot_rho(recorder, title=""):
     if "rho_posterior" in vals and all(p is not None for p in vals["rho_posterior"]):
         P = np.array([np.asarray(p, dtype=np.float64) for p in vals["rho_posterior"]])
         if P.ndim == 2 and P.shape[1] > 1:  # a fixed r's one-point 'grid' says nothing an image would show
-            # the grid's cells tile [0, 1] (cell centres (k + 1/2) / G); each column is one step
+            # the grid's equal cells tile [0, 1] (cell k is [k / G, (k + 1) / G]); each column is one step
             half = 0.5 * np.median(np.diff(t)) if len(t) > 1 else 0.1
             ax.imshow(P.T, origin="lower", aspect="auto", cmap="Greys", extent=[t[0] - half, t[-1] + half, 0, 1],
                       alpha=0.6, interpolation="nearest")

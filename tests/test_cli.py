@@ -243,7 +243,9 @@ def test_stream_json_contract(tmp_path):
     for s in steps:
         assert {"t", "rho_mean", "rho_ci90", "p_rational_now", "r", "n_s", "n_opt", "ess", "collision_rate"} <= set(s)
         lo, hi = s["rho_ci90"]
-        assert 0 <= lo <= s["rho_mean"] <= hi <= 1 and s["r"] >= 0 and s["ess"] > 0
+        # an equal-tailed interval need not hold the mean of a skewed posterior: the fitted 1 s
+        # prior, a Beta of mean 0.002 with a + b = 0.5, has its 95 % quantile below 1e-22
+        assert 0 <= lo <= hi <= 1 and 0 <= s["rho_mean"] <= 1 and s["r"] >= 0 and s["ess"] > 0
         assert 0 <= s["p_rational_now"] <= 1 and "follows" not in s
     assert [s["t"] for s in steps] == sorted(s["t"] for s in steps)
 

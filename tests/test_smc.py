@@ -374,6 +374,29 @@ def test_regime_grid_holds_its_prior_mean_even_where_an_end_cell_holds_the_mass(
     # a uniform prior's cells are their centres
     flat = RegimePosterior(rho0=0.5, switch_rate=0.5, concentration=2.0, n_grid=10)
     np.testing.assert_allclose(flat.rho, (np.arange(10) + 0.5) / 10, atol=1e-12)
+    # after evidence for the rational mode (the shipped 1 s and 3 s priors): the interval's ends
+    # are the posterior's quantiles with each cell's mass spread as the prior spreads it
+    for rho0, conc in ((0.002, 0.5), (0.005, 0.5)):
+        post = RegimePosterior(rho0=rho0, switch_rate=0.05, concentration=conc)
+        for _ in range(12):
+            post.predict()
+            post.update(np.log(20.0), 0.0)
+        a, b = rho0 * conc, (1 - rho0) * conc
+        p = post.marginal / post.marginal.sum()
+        cells = np.concatenate([[0.0], np.cumsum(p)])
+        lo, hi = post.credible_interval()
+        assert post.mean > 0.3 and 0 <= lo < post.mean < hi <= 1
+        for x, q in ((lo, 0.05), (hi, 0.95)):
+            k = int(np.searchsorted(post.edges, x, side="right")) - 1
+            within = (betainc(a, b, x) - betainc(a, b, post.edges[k])) / (betainc(a, b, post.edges[k + 1]) - betainc(a, b, post.edges[k]))
+            assert cells[k] + p[k] * within == pytest.approx(q, abs=1e-9)
+    # a cell the prior gives under 1e-12 of its mass spreads its posterior mass uniformly
+    post = RegimePosterior(rho0=1e-6, switch_rate=0.5, concentration=20.0)
+    far = int(np.argmax(np.diff(betainc(1e-6 * 20.0, (1 - 1e-6) * 20.0, post.edges)) <= 1e-12))
+    assert far > 0
+    post.p = np.zeros_like(post.p)
+    post.p[far] = 0.5
+    assert post.credible_interval() == pytest.approx(tuple(post.edges[far] + np.array([0.05, 0.95]) / len(post.rho)))
 
 
 def test_fit_regime_recovers_the_switching_rate_and_the_propensity():

@@ -116,6 +116,12 @@ def test_a_state_before_any_step_and_without_a_pair_round_trips():
     (lambda sd: sd.update(torch_rng=np.zeros(3, np.uint8)), "'torch_rng' is not a torch generator state"),
     (lambda sd: sd.update(format="something else"), "format"),
     (lambda sd: sd.update({"ratio.config": json.dumps({"r": 1.0})}), "settings"),
+    # a state saved under another prior (or before stop 26, whose config had no rho0): its joint
+    # p is on another grid of cell values, so it is refused rather than read on this one
+    (lambda sd: sd.update({"ratio.config": json.dumps({k: v for k, v in json.loads(sd["ratio.config"]).items()
+                                                       if k != "rho0"}, sort_keys=True)}), "settings"),
+    (lambda sd: sd.update({"ratio.config": json.dumps({**json.loads(sd["ratio.config"]), "rho0": 0.5},
+                                                      sort_keys=True)}), "settings"),
     (lambda sd: sd.update({"buffer.yaw_counts": np.array([[1, 2]] * len(json.loads(sd["buffer.yaw_ids"])))}),
      "backwards <= moving"),
 ])

@@ -71,7 +71,7 @@ class StepResult:
     log_evidence: float  # log density of this step's observation under the last prediction (NaN if not updated)
     route_probs: np.ndarray
     rho_mean: float
-    rho_ci90: tuple
+    rho_ci90: tuple  # the propensity's equal-tailed 90 % interval (it need not hold rho_mean: a skewed posterior)
     r: float
     ratio_updated: bool
     mpc_fallback: bool

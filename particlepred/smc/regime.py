@@ -20,12 +20,14 @@ the posterior multiplies by (1 − ρ) each step and its mean falls as 1/(k + 2)
 The prior on ρ is a Beta with mean ρ₀ and ``concentration`` a + b (2 with ρ₀ = 0.5 is uniform),
 each of the grid's equal cells given its Beta mass; the first mode is drawn from it. Each cell's
 ρ (``rho``) is the prior's mean within that cell, so the grid's prior mean is ρ₀ exactly. Cell
-centres would bias it wherever a or b < 1 puts most of the mass in an end cell: the fitted
+centres would bias it wherever a or b < 1 puts most of the mass in an end cell: stop 25's fitted
 ρ₀ = 0.002 with a + b = 20 puts 95 % of it in [0, 0.0099], whose centre, 0.00495, is 14 times
 that cell's mean, 0.00035, and the grid's prior mean would be 0.0064 (the stops before stop 26
-did that). Within a cell the posterior keeps the prior's shape (the likelihood is read at the
-cell's ρ), and :meth:`RegimePosterior.credible_interval` reads its quantiles with that shape:
-before any observation they are the Beta's own.
+did that). Within a cell the likelihood is read at the cell's ρ, so the posterior keeps the
+prior's shape there, and :meth:`RegimePosterior.credible_interval` reads its quantiles with that
+shape: before any observation they are the Beta's own. That is exact in the prior's mean only:
+a likelihood of k rational redraws within a cell is read as E[ρ | cell]^k, not E[ρ^k | cell],
+so after evidence for the rational mode the posterior within an end cell is placed too low.
 """
 
 from __future__ import annotations

@@ -116,7 +116,9 @@ def _ratio_config(ratio):
     from particlepred.smc.regime import RegimePosterior
 
     if isinstance(ratio, RegimePosterior):
-        return "RegimePosterior", {"switch_rate": ratio.switch_rate, "dt": ratio.dt,
+        # rho0 too: each grid cell's rho is the prior's mean within it (stop 26), so a state's
+        # joint p means what it says only on the grid of the prior it was saved under
+        return "RegimePosterior", {"rho0": float(ratio.rho0), "switch_rate": ratio.switch_rate, "dt": ratio.dt,
                                    "concentration": float(ratio.concentration),
                                    "forgetting": float(ratio.forgetting), "r_max": float(ratio.r_max),
                                    "min_share": float(ratio.min_share), "n_grid": len(ratio.rho)}
