@@ -48,17 +48,17 @@ MIN_SWITCH_RATE = 0.05
 
 def beta_cells(rho0, concentration, edges):
     """Each cell's ρ and prior mass under the Beta of mean ``rho0`` and a + b = ``concentration``
-    on cells with these ``edges``: the ρ is the Beta's mean within the cell, E[ρ | cell] =
-    ρ₀ · ΔI(a + 1, b) / ΔI(a, b) (I the regularised incomplete beta function), clipped to the
-    cell; a cell whose mass is below 1e-12 (its CDF difference lost to rounding) takes its
-    centre.
+    on cells with these ``edges``, and the Beta's CDF at the edges: the ρ is the Beta's mean
+    within the cell, E[ρ | cell] = ρ₀ · ΔI(a + 1, b) / ΔI(a, b) (I the regularised incomplete
+    beta function, the CDF), clipped to the cell; a cell whose mass is below 1e-12 (its CDF
+    difference lost to rounding) takes its centre.
 
     Examples
     --------
-    >>> rho, mass = beta_cells(0.002, 20.0, np.linspace(0.0, 1.0, 102))
+    >>> rho, mass, _ = beta_cells(0.002, 20.0, np.linspace(0.0, 1.0, 102))
     >>> round(float(mass[0]), 4), round(float(rho[0]), 5), round(float(rho @ mass / mass.sum()), 6)
     (0.9503, 0.00035, 0.002)
-    >>> rho, _ = beta_cells(0.5, 2.0, np.linspace(0.0, 1.0, 11))  # uniform: the centres
+    >>> rho, _, _ = beta_cells(0.5, 2.0, np.linspace(0.0, 1.0, 11))  # uniform: the centres
     >>> rho.round(6).tolist()[:3]
     [0.05, 0.15, 0.25]
     """
@@ -68,12 +68,13 @@ def beta_cells(rho0, concentration, edges):
 
     a, b = rho0 * concentration, (1 - rho0) * concentration
     edges = np.asarray(edges, dtype=np.float64)
-    mass = np.diff(betainc(a, b, edges))
+    cdf = betainc(a, b, edges)
+    mass = np.diff(cdf)
     first = rho0 * np.diff(betainc(a + 1.0, b, edges))  # E[ρ; cell], as a / (a + b) = ρ₀
     centre = 0.5 * (edges[1:] + edges[:-1])
     ok = mass > 1e-12
     rho = np.where(ok, np.clip(first / np.where(ok, mass, 1.0), edges[:-1], edges[1:]), centre)
-    return rho, mass
+    return rho, mass, cdf
 
 
 class RegimePosterior(GridSummary):
@@ -125,7 +126,8 @@ class RegimePosterior(GridSummary):
         # each cell's prior mass from the Beta's CDF: its density is infinite at 0 or 1 when
         # a or b < 1, which a density read at the cell centres would miss
         self._edges = np.linspace(0.0, 1.0, n_grid + 1)
-        self.rho, prior = beta_cells(rho0, concentration, self._edges)
+        # the prior's CDF at the edges is kept for credible_interval, which reads it every step
+        self.rho, prior, self._prior_cdf = beta_cells(rho0, concentration, self._edges)
         self._beta = (rho0 * concentration, (1 - rho0) * concentration)
         self.prior_rho = prior / prior.sum()
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
@@ -162,17 +164,17 @@ class RegimePosterior(GridSummary):
         beta = self.__dict__.get("_beta")
         if beta is None:  # a posterior pickled before stop 26: its cells' mass spread uniformly
             return super().credible_interval(mass)
-        from scipy.special import betainc, betaincinv
+        from scipy.special import betaincinv
 
         a, b = beta
         p = np.asarray(self.marginal, dtype=np.float64)
         cdf = np.concatenate([[0.0], np.cumsum(p) / p.sum()])
-        edges = self.edges
+        edges, prior_cdf = self.edges, self._prior_cdf
         out = []
         for q in ((1 - mass) / 2, 1 - (1 - mass) / 2):
             k = min(max(int(np.searchsorted(cdf, q, side="left")), 1), len(p))  # the cell where the CDF reaches q
             frac = (q - cdf[k - 1]) / (cdf[k] - cdf[k - 1]) if cdf[k] > cdf[k - 1] else 0.0
-            lo, hi = betainc(a, b, edges[k - 1]), betainc(a, b, edges[k])
+            lo, hi = prior_cdf[k - 1], prior_cdf[k]
             if hi - lo > 1e-12:
                 x = float(np.clip(betaincinv(a, b, lo + frac * (hi - lo)), edges[k - 1], edges[k]))
             else:
