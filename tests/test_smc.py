@@ -368,7 +368,7 @@ def test_regime_grid_holds_its_prior_mean_even_where_an_end_cell_holds_the_mass(
     assert 0 <= lo < post.rho[0] < hi <= post.edges[1]
     # a posterior pickled before the cells kept their edges and prior (equal cells, centres as rho)
     old = pickle.loads(pickle.dumps(post))
-    del old.__dict__["_edges"], old.__dict__["_beta"]
+    del old.__dict__["_edges"], old.__dict__["_prior_cdf"]
     np.testing.assert_allclose(old.edges, post.edges)
     assert old.credible_interval() == pytest.approx((0.05 * post.edges[1], 0.95 * post.edges[1]))
     # a uniform prior's cells are their centres

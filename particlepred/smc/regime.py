@@ -128,7 +128,6 @@ class RegimePosterior(GridSummary):
         self._edges = np.linspace(0.0, 1.0, n_grid + 1)
         # the prior's CDF at the edges is kept for credible_interval, which reads it every step
         self.rho, prior, self._prior_cdf = beta_cells(rho0, concentration, self._edges)
-        self._beta = (rho0 * concentration, (1 - rho0) * concentration)
         self.prior_rho = prior / prior.sum()
         self.p0 = np.stack([self.prior_rho * self.rho, self.prior_rho * (1 - self.rho)], -1)  # (G, 2): R, L
         self.reset()
@@ -161,15 +160,15 @@ class RegimePosterior(GridSummary):
         >>> bool(np.isclose(lo, betaincinv(0.2, 19.8, 0.05))), bool(np.isclose(hi, betaincinv(0.2, 19.8, 0.95)))
         (True, True)
         """
-        beta = self.__dict__.get("_beta")
-        if beta is None:  # a posterior pickled before stop 26: its cells' mass spread uniformly
+        prior_cdf = self.__dict__.get("_prior_cdf")
+        if prior_cdf is None:  # a posterior pickled before stop 26: its cells' mass spread uniformly
             return super().credible_interval(mass)
         from scipy.special import betaincinv
 
-        a, b = beta
+        a, b = self.rho0 * self.concentration, (1 - self.rho0) * self.concentration
         p = np.asarray(self.marginal, dtype=np.float64)
         cdf = np.concatenate([[0.0], np.cumsum(p) / p.sum()])
-        edges, prior_cdf = self.edges, self._prior_cdf
+        edges = self.edges
         out = []
         for q in ((1 - mass) / 2, 1 - (1 - mass) / 2):
             k = min(max(int(np.searchsorted(cdf, q, side="left")), 1), len(p))  # the cell where the CDF reaches q
